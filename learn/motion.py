@@ -1,0 +1,97 @@
+"""A learned motion as every later stage uses it: numpy in, numpy out, the demos' own units.
+
+``LearnedMotion`` wraps a *field* (the numpy twin of a trained network, working in normalised
+coordinates: target at the origin, data scaled to about [-1, 1]) with the normalisation and,
+for motions learned in a task frame (e.g. a LASA shape drawn on the table), the map between world
+coordinates and the task frame.
+
+Field protocol (implemented by ``learn.discrete`` and ``learn.periodic``)::
+
+    field.dim                      dimension of the normalised space
+    field.velocity(z)  (N, k)->(N, k)   normalised velocity, no autograd
+    field.lyapunov(z)  (N, k)->(N,)
+    field.config  -> dict          JSON-serialisable architecture / constants
+    field.arrays  -> dict[str, np.ndarray]   weights
+    FieldClass.from_arrays(config, arrays)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field as dc_field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class Field(Protocol):
+    dim: int
+    config: dict
+    arrays: dict[str, np.ndarray]
+
+    def velocity(self, z: np.ndarray) -> np.ndarray: ...
+    def lyapunov(self, z: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass
+class TaskFrame:
+    """World <-> task coordinates: ``z_task = axes.T @ (x_world - origin)``.
+
+    ``axes`` is (D_world, k) with orthonormal columns (k = task dimension, e.g. 2 for a motion
+    in the table plane). Off the task subspace the motion is pulled back with ``normal_gain`` (1/s).
+    """
+
+    origin: np.ndarray
+    axes: np.ndarray
+    normal_gain: float = 5.0
+
+    def to_task(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.origin) @ self.axes
+
+    def to_world(self, z: np.ndarray) -> np.ndarray:
+        return self.origin + z @ self.axes.T
+
+    def velocity_to_world(self, x: np.ndarray, v_task: np.ndarray) -> np.ndarray:
+        off = (x - self.origin) - ((x - self.origin) @ self.axes) @ self.axes.T
+        return v_task @ self.axes.T - self.normal_gain * off
+
+
+@dataclass
+class LearnedMotion:
+    kind: str                     # "discrete" | "periodic"
+    field: Field
+    target: np.ndarray            # (k,) task-frame target (periodic: the normalisation centre)
+    scale: float                  # z = (x_task - target) / scale
+    frame: TaskFrame | None = None
+    metadata: dict[str, Any] = dc_field(default_factory=dict)
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the positions ``velocity`` takes (world dimension when a frame is set)."""
+        return int(self.frame.axes.shape[0]) if self.frame is not None else int(self.field.dim)
+
+    @property
+    def target_world(self) -> np.ndarray:
+        return self.frame.to_world(self.target) if self.frame is not None else self.target
+
+    def _batch(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
+        x = np.asarray(x, dtype=np.float64)
+        single = x.ndim == 1
+        x2 = x[None] if single else x
+        if x2.ndim != 2 or x2.shape[1] != self.dim:
+            raise ValueError(f"expected positions of shape ({self.dim},) or (N, {self.dim}), got {x.shape}")
+        return x2, single
+
+    def velocity(self, x: np.ndarray) -> np.ndarray:
+        """Velocity at ``x`` (shape (d,) or (N, d)) in the demos' units per second."""
+        x2, single = self._batch(x)
+        xt = self.frame.to_task(x2) if self.frame is not None else x2
+        v = self.scale * self.field.velocity((xt - self.target) / self.scale)
+        if self.frame is not None:
+            v = self.frame.velocity_to_world(x2, v)
+        return v[0] if single else v
+
+    def lyapunov(self, x: np.ndarray) -> np.ndarray:
+        x2, single = self._batch(x)
+        xt = self.frame.to_task(x2) if self.frame is not None else x2
+        V = self.field.lyapunov((xt - self.target) / self.scale)
+        return V[0] if single else V

@@ -1,0 +1,10 @@
+"""Shared test set-up: one thread per numeric library (2-core machine), headless plotting."""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
