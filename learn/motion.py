@@ -10,6 +10,7 @@ Field protocol (implemented by ``learn.discrete`` and ``learn.periodic``)::
     field.dim                      dimension of the normalised space
     field.velocity(z)  (N, k)->(N, k)   normalised velocity, no autograd
     field.lyapunov(z)  (N, k)->(N,)
+    field.lyapunov_grad(z)  (N, k)->(N, k)   row gradient dV/dz (for `learn check`: V-dot, grad V . z)
     field.config  -> dict          JSON-serialisable architecture / constants
     field.arrays  -> dict[str, np.ndarray]   weights
     FieldClass.from_arrays(config, arrays)
@@ -30,6 +31,7 @@ class Field(Protocol):
 
     def velocity(self, z: np.ndarray) -> np.ndarray: ...
     def lyapunov(self, z: np.ndarray) -> np.ndarray: ...
+    def lyapunov_grad(self, z: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass
