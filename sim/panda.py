@@ -1,0 +1,317 @@
+"""The Franka Panda in PyBullet: state, kinematics, dynamics and torque actuation in one place.
+
+Every PyBullet pitfall of the arm is handled here so that controllers never meet them
+(DESIGN §5, measured on this machine):
+
+* ``calculateJacobian`` / ``calculateMassMatrix`` / ``calculateInverseDynamics`` segfault when given
+  numpy arrays: this module converts to plain ``float`` lists before every call.
+* They want *all 9* movable joints (7 arm + 2 fingers); we pass all 9 and return the 7-joint arm
+  blocks (the fingers do not move the end effector, their Jacobian columns are zero).
+* The URDF's default velocity motors fight torque control: they are disabled once, on the first
+  :meth:`Panda.apply_torques`.
+* ``applyExternalForce`` lasts one simulation step: :meth:`Panda.apply_external_force` must be
+  called every step the force should act.
+* The end effector is link 11, ``panda_grasptarget`` (between the finger tips).
+
+The fingers are not part of the arm's control: a PyBullet position motor holds them at a fixed
+opening, so controllers only ever deal with the 7 arm joints.
+
+Limits are those of the real Panda (Franka's datasheet); PyBullet also enforces the URDF's own.
+The URDF's link inertias are placeholders (0.1 kg·m² per link, loaded as they are): the simulated
+wrist is heavier than a real Panda's (task-space rotational inertia ~0.6–1 kg·m²). The controllers
+design their damping from the task-space inertia, so they stay well damped with either model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from sim.messages import WORLD_FRAME, RobotState
+
+URDF = "franka_panda/panda.urdf"
+EE_LINK = 11                          # panda_grasptarget
+ARM_JOINTS = (0, 1, 2, 3, 4, 5, 6)     # PyBullet joint indices of the 7 revolute arm joints
+FINGER_JOINTS = (9, 10)
+MOVABLE_JOINTS = ARM_JOINTS + FINGER_JOINTS
+ARM_LIST = list(ARM_JOINTS)
+N_ARM = 7
+
+# Real Panda limits (Franka datasheet): rad, rad/s, N·m.
+Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+DQ_MAX = np.array([2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100])
+TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+FINGER_OPENING = 0.02                 # m per finger, held fixed
+FINGER_FORCE_MAX = 20.0               # N
+
+# The "ready" posture of Franka's examples: elbow up, gripper pointing down.
+READY_Q = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
+# Gripper pointing down (tool z axis = world -z), fingers along world y.
+DOWN_ORIENTATION = np.array(pb.getQuaternionFromEuler([np.pi, 0.0, 0.0]))
+
+
+def _floats(v: Sequence[float]) -> list[float]:
+    """Plain Python floats: PyBullet's dynamics calls crash on numpy input."""
+    return [float(x) for x in v]
+
+
+@dataclass
+class PandaReading:
+    """One read of the arm (7 arm joints only) and its end effector, world frame."""
+
+    q: np.ndarray              # (7,) rad
+    dq: np.ndarray             # (7,) rad/s
+    ee_position: np.ndarray    # (3,) m
+    ee_orientation: np.ndarray  # (4,) quaternion x, y, z, w
+    ee_linear_velocity: np.ndarray   # (3,) m/s
+    ee_angular_velocity: np.ndarray  # (3,) rad/s
+    q9: list[float]            # all 9 movable joints (arm + fingers), as lists for PyBullet
+    dq9: list[float]
+
+
+class Panda:
+    """A Panda loaded into one PyBullet client (never the global default client)."""
+
+    def __init__(self, client: int, base_position: Sequence[float] = (0.0, 0.0, 0.0),
+                 q0: Sequence[float] = READY_Q, clock: Callable[[], float] | None = None):
+        self.client = client
+        self.clock = clock            # sim time source for state(); World passes its own
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
+        self.body = pb.loadURDF(URDF, _floats(base_position), useFixedBase=True,
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        self.joint_names = [pb.getJointInfo(self.body, j, physicsClientId=client)[1].decode()
+                            for j in ARM_JOINTS]
+        self.link_names = ["panda_link0"] + [
+            pb.getJointInfo(self.body, j, physicsClientId=client)[12].decode()
+            for j in range(pb.getNumJoints(self.body, physicsClientId=client))]
+        self._parents = [pb.getJointInfo(self.body, j, physicsClientId=client)[16]
+                         for j in range(pb.getNumJoints(self.body, physicsClientId=client))]
+        # The base pose PyBullet reports is its inertial frame; the URDF frame is offset from it.
+        info = pb.getDynamicsInfo(self.body, -1, physicsClientId=client)
+        self._base_inertial_inv = pb.invertTransform(info[3], info[4])
+        self.q_min, self.q_max, self.dq_max, self.tau_max = Q_MIN, Q_MAX, DQ_MAX, TAU_MAX
+        self._torque_mode = False
+        self._fingers = [FINGER_OPENING, FINGER_OPENING]
+        self._finger_velocities = [0.0, 0.0]
+        self.last_torques = np.zeros(N_ARM)
+        self.reset_joints(q0)
+
+    # ------------------------------------------------------------ state
+    def reset_joints(self, q: Sequence[float], dq: Sequence[float] | None = None) -> None:
+        """Teleport the arm to ``q`` (7,) with velocity ``dq`` (default zero); fingers at the fixed opening."""
+        q = np.asarray(q, dtype=float)
+        dq = np.zeros(N_ARM) if dq is None else np.asarray(dq, dtype=float)
+        if q.shape != (N_ARM,) or dq.shape != (N_ARM,):
+            raise ValueError(f"expected 7 joint values, got q {q.shape} and dq {dq.shape}")
+        for j, qj, dqj in zip(ARM_JOINTS, q, dq):
+            pb.resetJointState(self.body, j, float(qj), float(dqj), physicsClientId=self.client)
+        for j in FINGER_JOINTS:
+            pb.resetJointState(self.body, j, FINGER_OPENING, 0.0, physicsClientId=self.client)
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q, dq) of the 7 arm joints."""
+        s = pb.getJointStates(self.body, ARM_JOINTS, physicsClientId=self.client)
+        return np.array([x[0] for x in s]), np.array([x[1] for x in s])
+
+    def _q9(self, q: Sequence[float] | None) -> list[float]:
+        """All 9 movable joint positions as a list (what the dynamics calls want).
+
+        With ``q`` given, the fingers are taken from the last :meth:`read` (they are held fixed and
+        do not move the end effector).
+        """
+        if q is None:
+            return [x[0] for x in pb.getJointStates(self.body, MOVABLE_JOINTS, physicsClientId=self.client)]
+        return [float(x) for x in q] + self._fingers
+
+    def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """End-effector position (3,) and orientation quaternion (x, y, z, w), world frame."""
+        ls = pb.getLinkState(self.body, EE_LINK, computeForwardKinematics=1, physicsClientId=self.client)
+        return np.array(ls[4]), np.array(ls[5])
+
+    def ee_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """End-effector linear (m/s) and angular (rad/s) velocity, world frame."""
+        ls = pb.getLinkState(self.body, EE_LINK, computeLinkVelocity=1, computeForwardKinematics=1,
+                             physicsClientId=self.client)
+        return np.array(ls[6]), np.array(ls[7])
+
+    def read(self) -> PandaReading:
+        """Joints and end effector in one go (what a controller needs each tick)."""
+        s = pb.getJointStates(self.body, MOVABLE_JOINTS, physicsClientId=self.client)
+        q9, dq9 = [x[0] for x in s], [x[1] for x in s]
+        self._fingers, self._finger_velocities = q9[N_ARM:], dq9[N_ARM:]
+        ls = pb.getLinkState(self.body, EE_LINK, computeLinkVelocity=1, computeForwardKinematics=1,
+                             physicsClientId=self.client)
+        return PandaReading(np.array(q9[:N_ARM]), np.array(dq9[:N_ARM]), np.array(ls[4]), np.array(ls[5]),
+                            np.array(ls[6]), np.array(ls[7]), q9, dq9)
+
+    # ------------------------------------------------------------ kinematics and dynamics
+    def jacobian(self, q: Sequence[float] | None = None) -> np.ndarray:
+        """(6, 7) geometric Jacobian of the end effector (rows: linear, angular) at ``q`` (default: now)."""
+        q9 = self._q9(q)
+        zeros = [0.0] * 9
+        jl, ja = pb.calculateJacobian(self.body, EE_LINK, [0.0, 0.0, 0.0], q9, zeros, zeros,
+                                      physicsClientId=self.client)
+        return np.array(jl + ja)[:, :N_ARM]
+
+    def mass_matrix(self, q: Sequence[float] | None = None) -> np.ndarray:
+        """(7, 7) joint-space inertia of the arm at ``q``."""
+        return np.array(pb.calculateMassMatrix(self.body, self._q9(q), physicsClientId=self.client))[:N_ARM, :N_ARM]
+
+    def gravity_torques(self, q: Sequence[float] | None = None) -> np.ndarray:
+        """(7,) torques that hold the arm still against gravity at ``q``."""
+        zeros = [0.0] * 9
+        return np.array(pb.calculateInverseDynamics(self.body, self._q9(q), zeros, zeros,
+                                                    physicsClientId=self.client)[:N_ARM])
+
+    def bias_torques(self, reading: "PandaReading | None" = None) -> np.ndarray:
+        """(7,) gravity + Coriolis/centrifugal torques at the state of ``reading`` (default: now)."""
+        r = self.read() if reading is None else reading
+        return np.array(pb.calculateInverseDynamics(self.body, r.q9, r.dq9, [0.0] * 9,
+                                                    physicsClientId=self.client)[:N_ARM])
+
+    # ------------------------------------------------------------ actuation
+    def apply_torques(self, tau: Sequence[float]) -> np.ndarray:
+        """Command 7 arm torques for the next step, clipped to the real Panda's limits.
+
+        Returns the torques actually applied. The first call disables the URDF's default velocity
+        motors on the arm joints (they otherwise brake every joint) and leaves the fingers to a
+        position motor holding them at the fixed opening.
+        """
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (N_ARM,):
+            raise ValueError(f"expected 7 arm torques, got shape {tau.shape}")
+        if not np.isfinite(tau).all():
+            raise ValueError(f"non-finite torque command {tau}")
+        if not self._torque_mode:
+            self._enter_torque_mode()
+        tau = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
+        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=tau.tolist(),
+                                     physicsClientId=self.client)
+        self.last_torques = tau
+        return tau
+
+    def _enter_torque_mode(self) -> None:
+        c = self.client
+        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.VELOCITY_CONTROL, forces=[0.0] * N_ARM,
+                                     physicsClientId=c)
+        pb.setJointMotorControlArray(self.body, list(FINGER_JOINTS), pb.POSITION_CONTROL,
+                                     targetPositions=[FINGER_OPENING] * 2, forces=[FINGER_FORCE_MAX] * 2,
+                                     physicsClientId=c)
+        self._torque_mode = True
+
+    def apply_external_force(self, force: Sequence[float], at: Sequence[float] | None = None) -> None:
+        """A force (N, world frame) at the end effector for the next step only: call every step.
+
+        ``at``: the end-effector position if the caller has it (saves a query), else looked up.
+        """
+        f = _floats(force)
+        if len(f) != 3 or not all(math.isfinite(x) for x in f):
+            raise ValueError(f"expected a finite 3-D force, got {force!r}")
+        if at is None:
+            at = pb.getLinkState(self.body, EE_LINK, computeForwardKinematics=1, physicsClientId=self.client)[4]
+        pb.applyExternalForce(self.body, EE_LINK, f, _floats(at), pb.WORLD_FRAME, physicsClientId=self.client)
+
+    # ------------------------------------------------------------ posing
+    def reset_to_ee(self, position: Sequence[float], orientation: Sequence[float] | None = None,
+                    tol: float = 1e-5, max_iter: int = 300) -> np.ndarray:
+        """Teleport the arm so that the end effector is at ``position`` (default orientation: pointing down).
+
+        Damped least-squares IK on the 6-D pose error from the ready posture, its null space pulled
+        towards the ready posture, joints kept inside the limits; iterated until the position error is
+        below ``tol`` m. Joints end at zero velocity. Returns q (7,); ``ValueError`` when unreachable.
+        """
+        target = np.asarray(position, dtype=float)
+        orn = DOWN_ORIENTATION if orientation is None else np.asarray(orientation, dtype=float)
+        if target.shape != (3,) or orn.shape != (4,) or not (np.all(np.isfinite(target)) and np.all(np.isfinite(orn))):
+            raise ValueError(f"reset_to_ee: expected a finite position (3,) and quaternion (4,), got {position!r}")
+        orn = orn / np.linalg.norm(orn)
+        margin = 0.05
+        lo, hi = Q_MIN + margin, Q_MAX - margin
+        q = READY_Q.copy()
+        err_p = err_r = np.inf
+        for _ in range(max_iter):
+            self.reset_joints(q)
+            pos, cur = self.ee_pose()
+            e = np.concatenate([target - pos, orientation_error(orn, cur)])
+            err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if err_p < tol and err_r < 1e-4:
+                return q
+            J = self.jacobian(q)
+            Jdls = J.T @ np.linalg.inv(J @ J.T + 1e-4 * np.eye(6))     # damped: robust near singularities
+            null = np.eye(N_ARM) - np.linalg.pinv(J) @ J                # exact: no bias on the pose
+            dq = Jdls @ e + null @ (0.2 * (READY_Q - q))
+            q = np.clip(q + np.clip(dq, -0.3, 0.3), lo, hi)
+        raise ValueError(f"reset_to_ee: pose at {target.round(3).tolist()} not reachable "
+                         f"(error {err_p * 1000:.1f} mm, {np.degrees(err_r):.1f} deg)")
+
+    # ------------------------------------------------------------ messages
+    def state(self, seq: int, t: float | None = None) -> RobotState:
+        """The ``lfd.RobotState`` message of the arm now (``tau``: last commanded torques).
+
+        ``t`` defaults to the clock given at construction (the world's sim time).
+        """
+        if t is None:
+            t = self.clock() if self.clock is not None else 0.0
+        r = self.read()
+        return RobotState(t=t, seq=seq, joint_names=list(self.joint_names), q=r.q.tolist(), dq=r.dq.tolist(),
+                          tau=self.last_torques.tolist(), ee_position=r.ee_position.tolist(),
+                          ee_orientation=r.ee_orientation.tolist(),
+                          ee_linear_velocity=r.ee_linear_velocity.tolist(),
+                          ee_angular_velocity=r.ee_angular_velocity.tolist())
+
+    def link_transforms(self) -> list[tuple[str, str, list[float], list[float]]]:
+        """(parent, child, translation, rotation xyzw) of every link, starting at ``world -> panda_link0``.
+
+        For Foxglove's ``FrameTransforms``: the 3-D panel then draws the arm's frames; the last
+        one is the end-effector frame ``panda_grasptarget``.
+        """
+        c = self.client
+        bpos, born = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        base = pb.multiplyTransforms(bpos, born, *self._base_inertial_inv)
+        states = pb.getLinkStates(self.body, list(range(len(self._parents))), computeForwardKinematics=1,
+                                  physicsClientId=c)
+        world = [base] + [(s[4], s[5]) for s in states]   # index 0: link0, index j+1: link j
+        out = [(WORLD_FRAME, self.link_names[0], list(base[0]), list(base[1]))]
+        for j, parent in enumerate(self._parents):
+            ppos, porn = world[parent + 1]
+            inv = pb.invertTransform(ppos, porn)
+            rel = pb.multiplyTransforms(inv[0], inv[1], *world[j + 1])
+            out.append((self.link_names[parent + 1], self.link_names[j + 1], list(rel[0]), list(rel[1])))
+        return out
+
+
+def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    """Hamilton product of quaternions in (x, y, z, w) order."""
+    ax, ay, az, aw = (float(x) for x in a)
+    bx, by, bz, bw = (float(x) for x in b)
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+def orientation_error(desired: Sequence[float], current: Sequence[float]) -> np.ndarray:
+    """Rotation vector (3,) that turns ``current`` into ``desired`` (world frame), the short way.
+
+    Scalar arithmetic on purpose: this runs every control tick and numpy's per-call overhead on
+    4-vectors costs more than the maths.
+    """
+    ax, ay, az, aw = (float(x) for x in desired)
+    bx, by, bz, bw = (-float(current[0]), -float(current[1]), -float(current[2]), float(current[3]))
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    w = aw * bw - ax * bx - ay * by - az * bz
+    if w < 0:             # q and -q are the same rotation: take the short one
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return np.zeros(3)
+    k = 2.0 * math.atan2(s, w) / s
+    return np.array([x * k, y * k, z * k])
