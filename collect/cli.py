@@ -1,0 +1,163 @@
+"""The ``collect`` command: record, info, repair, export. A thin layer over the library functions.
+
+Every user mistake (a bad file, an unknown task, a bad option) ends as one line on stderr and exit
+status 2; Ctrl-C and SIGTERM during ``collect record`` finalise a valid file with the episodes
+finished so far.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+from collect.mcap_io import RecordingError
+
+EXIT_USAGE = 2
+INTERRUPTED = 130
+
+
+class _Stop(KeyboardInterrupt):
+    """SIGTERM, turned into the same path as Ctrl-C: finalise the file, then exit."""
+
+
+def _raise_stop(signum, frame) -> None:
+    raise _Stop()
+
+
+class UsageError(Exception):
+    """A malformed command line (message: one line)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line (argparse prints the usage too; --help shows it)
+        raise UsageError(f"{self.prog}: {message} (see --help)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from sim.transport import add_zenoh_arguments
+
+    p = _Parser(prog="collect", description="Record kinesthetic demonstrations of the "
+                                "simulated Panda into MCAP (opens in Foxglove), inspect, repair and export them.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("record", help="record demonstrations into an MCAP file",
+                       description="Kinesthetic teaching: a scripted human-like hand moves the compliant arm "
+                       "along the task; what the arm did and the hand's force are recorded. "
+                       "--task teleop records while the arm follows velocity commands from zenoh; "
+                       "--from-zenoh records live zenoh traffic.")
+    r.add_argument("--task", help="reach | lasa:<Shape> | massage | ... | teleop")
+    r.add_argument("--demos", type=int, default=7, help="number of demonstrations (default 7)")
+    r.add_argument("-o", "--out", type=Path, required=True, help="output .mcap file")
+    r.add_argument("--seed", type=int, default=0, help="seed of the teacher's variability and the pushes")
+    r.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
+    r.add_argument("--gui", action="store_true", help="open PyBullet's window (watch, or drag the arm)")
+    r.add_argument("--pushes", default="none", help="push preset (none, gentle, human, rough) or schedule file")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--from-zenoh", metavar="KEYEXPR", dest="from_zenoh",
+                   help="record live zenoh traffic on KEYEXPR instead (e.g. 'panda/**')")
+    r.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="with --from-zenoh: stop after S seconds (default: until Ctrl-C)")
+    add_zenoh_arguments(r)
+
+    i = sub.add_parser("info", help="episodes, durations, rates, gaps, topics and run metadata of a recording")
+    i.add_argument("file", type=Path)
+    i.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    rp = sub.add_parser("repair", help="salvage the intact part of a truncated recording")
+    rp.add_argument("file", type=Path)
+    rp.add_argument("-o", "--out", type=Path, required=True)
+
+    e = sub.add_parser("export", help="complete episodes as demonstrations (.npz that learn fit reads)")
+    e.add_argument("file", type=Path)
+    e.add_argument("-o", "--out", type=Path, required=True)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as e:
+        print(f"collect: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return {"record": _record, "info": _info, "repair": _repair, "export": _export}[args.command](args)
+    except (RecordingError, ValueError, OSError) as e:
+        # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
+        # TransportError all carry a one-line message that names the file or option.
+        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        print(f"collect {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"collect {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
+
+
+def _record(args: argparse.Namespace) -> int:
+    from sim.transport import TransportError, options_from_args
+
+    if args.from_zenoh is None and not args.task:
+        raise ValueError("--task is required (or --from-zenoh KEYEXPR)")
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration must be > 0, got {args.duration}")
+    if args.demos < 1:
+        raise ValueError(f"--demos must be at least 1, got {args.demos}")
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
+    try:
+        if args.from_zenoh is not None or args.task == "teleop":
+            try:
+                zenoh_options = options_from_args(args)
+                try:
+                    from collect import live      # the zenoh recorders (written with the serve issue)
+                except ImportError as e:
+                    raise RecordingError(f"recording from zenoh is not available here ({e})") from None
+                if args.from_zenoh is not None:
+                    summary = live.record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options)
+                else:
+                    summary = live.record_teleop(args.out, args.demos, args.rate, args.seed, args.gui,
+                                                 zenoh_options)
+            except TransportError as e:
+                raise RecordingError(str(e)) from None
+        else:
+            from collect.record import record
+            summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
+                             pushes=args.pushes, progress=not args.quiet)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    text = summary.describe() if hasattr(summary, "describe") else str(summary)
+    print(text)
+    return INTERRUPTED if getattr(summary, "interrupted", False) else 0
+
+
+def _main_thread() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
+
+
+def _info(args: argparse.Namespace) -> int:
+    from collect.info import format_info, info
+    d = info(args.file)
+    print(json.dumps(d, indent=2) if args.json else format_info(d))
+    return 0
+
+
+def _repair(args: argparse.Namespace) -> int:
+    from collect.repair import repair
+    print(repair(args.file, args.out).summary())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from collect.export import export_npz
+    demos = export_npz(args.file, args.out)
+    n = [len(t) for t in demos.t]
+    print(f"{args.out}: {len(n)} demos ({demos.kind}, task {demos.meta['task']}, {demos.x[0].shape[1]}-D task frame, "
+          f"metres), {min(n)}..{max(n)} samples, episodes {demos.episodes}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
