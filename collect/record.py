@@ -22,6 +22,16 @@ the controller is the costly part of a step; at 250 Hz recording runs about twic
 a 1 kHz controller, and the recorded trajectories stay within 0.2 mm of the 1 kHz ones (both measured
 by ``collect.bench``). Pushes are evaluated and applied at every physics step.
 
+The per-step path is kept to three PyBullet calls: re-send the held torques, the hand's force at
+the end-effector position of the last control tick (at most 3 ms old: a lever of ~1 mm, i.e. a
+stray moment of ~0.01 N·m; while a push acts the point is looked up every step), and step.
+Reading the arm, the controller and the hand run at the control rate, the state messages and their
+JSON at the sample rate (a sample that falls on a control tick reuses its reading: no physics step
+lies between), ``/tf`` at ``tf_rate``. Measured CPU per recorded second (massage, on a loaded
+2-core machine; ~67 ms in all): physics ~18 ms, messages ~17 ms (mostly JSON: ~130 floats per
+sample; the MCAP writer's own share is ~4 µs a message), controller ticks ~20 ms (controller 11,
+reading 4, hand 3, torques 2), held re-sends ~4 ms.
+
 Ctrl-C or SIGTERM (caught while recording, acted on between two physics steps so that the MCAP
 writer is never cut mid-record) closes the running episode with an ``abort`` event — it is
 excluded from export — and finalises a valid file.
@@ -186,46 +196,59 @@ class _Session:
         t0 = world.t
         w.start_episode(index, t0, note=json.dumps({"start": teacher.start.round(4).tolist(),
                                                     "duration_s": round(teacher.duration, 3)}))
-        f_hand, tau = np.zeros(3), None
+        f_hand, tau, f_list, at = np.zeros(3), None, [0.0, 0.0, 0.0], None
         push_was_on, last_sample_t, push_label = False, t0, ""
+        has_pushes = bool(self.plan.pushes)
+        control_every, sample_every = self.control_every, self.sample_every
         for k in range(int(teacher.duration / PHYSICS_DT) + 1):
             if self.stop:
                 raise KeyboardInterrupt
-            if k % self.control_every == 0:      # controller and hand: held in between (see module docstring)
+            control, sample = k % control_every == 0, k % sample_every == 0
+            if control:      # controller and hand: held in between (see module docstring)
                 r = panda.read()
                 f_hand = teacher.force(k * PHYSICS_DT, r.ee_position, r.ee_linear_velocity)
+                f_list = f_hand.tolist()
+                at = r.ee_position.tolist()     # where the hand's force acts until the next tick
                 tau = self.controller.torques(r)
                 if world.gui:
                     world.set_marker("hand", teacher.reference(k * PHYSICS_DT), 0.01, (0.2, 0.6, 1.0, 0.8))
-            if self.plan.pushes:
+            if has_pushes:
                 f_push = self.plan.force_at(world.t)
                 push_on = bool(f_push.any())
             else:
                 f_push, push_on = _NO_FORCE, False
-            if k % self.sample_every == 0:
+            if sample:
                 labels = [p.label for p in self.plan.active(world.t)] if push_on else []
                 push_label = "+".join(labels) or push_label      # the trailing zero keeps its label
-                links = panda.link_transforms() if (k // self.sample_every) % self.tf_every == 0 else None
-                _sample(w, self.ch, panda.state(self.seq, world.t), f_hand,
-                        f_push if (push_on or push_was_on) else None, push_label, links)
+                links = panda.link_transforms() if (k // sample_every) % self.tf_every == 0 else None
+                # no physics step since the control tick's read: the same reading is the state now
+                state = panda.state_of(r if control else panda.read(), self.seq, world.t)
+                _sample(w, self.ch, state, f_hand, f_push if (push_on or push_was_on) else None, push_label, links)
                 self._log_new_pushes(labels)
                 push_was_on, last_sample_t, self.seq = push_on, world.t, self.seq + 1
                 self.bar.update(1, postfix=label)
-            panda.apply_torques(tau)                  # PyBullet forgets torques and forces after one step
-            panda.apply_external_force(f_hand + f_push)
+            # PyBullet forgets torques and forces after one step: held ones are re-sent every step
+            if control:
+                panda.apply_torques(tau)
+            else:
+                panda.reapply_torques()
+            if push_on:      # a push may be fast: its point is looked up now (the hand's is held)
+                panda.apply_external_force((f_hand + f_push).tolist())
+            else:
+                panda.apply_external_force(f_list, at)
             world.step()
         w.end_episode(last_sample_t, settings=settings)
         return last_sample_t - t0
 
     def _settle(self, n: int) -> None:
         """Let the arm settle in teaching mode after being put at the start (no hand, not recorded)."""
-        tau = None
         for k in range(n):
             if self.stop:
                 raise KeyboardInterrupt
             if k % self.control_every == 0:
-                tau = self.controller.torques()
-            self.panda.apply_torques(tau)
+                self.panda.apply_torques(self.controller.torques())
+            else:
+                self.panda.reapply_torques()
             self.world.step()
 
     def _log_new_pushes(self, labels: list[str]) -> None:

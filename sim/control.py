@@ -26,12 +26,16 @@ spring pulls with at most ``K·max_pose_error`` and the arm resumes from where i
 which is what a velocity field (a learned DS evaluated at the measured position) expects.
 
 Cost: Jacobian, gravity/Coriolis and the spring-dampers are computed on every call; the mass
-matrix and the null-space projector (two small matrix inverses, the heaviest terms) only every
+matrix and the null-space projector (a 7×7 solve and a 6×6 inverse, the heaviest terms) only every
 ``dynamics_every`` calls (default 10 in teaching mode, 4 for impedance: the inertia changes slowly
-with q, and the projector only shapes the weak posture term). Measured on an idle core: World.step
-~28 µs, TeachingController.torques ~30 µs, CartesianImpedanceController.torques ~45 µs. A caller
-may also run the controller below the physics rate (e.g. 250 Hz, holding the torques between
-ticks); both controllers were checked stable that way.
+with q, and the projector only shapes the weak posture term); the dynamics calls take the 9-joint
+lists the reading already holds, the damping design for a diagonal stiffness takes one small
+eigendecomposition (:func:`diagonal_critical_damping`), and 3-vector arithmetic is done on Python
+floats (numpy's per-call overhead on tiny arrays exceeds the maths). Measured on a shared core:
+World.step ~22 µs, TeachingController.torques ~29 µs (was 32), CartesianImpedanceController.torques
+~39 µs (was 51). A caller may also run the controller below the physics rate (e.g. 250 Hz,
+holding the torques between ticks, see ``Panda.reapply_torques``); both controllers were checked
+stable that way.
 """
 
 from __future__ import annotations
@@ -44,7 +48,6 @@ from sim.panda import N_ARM, Panda, PandaReading, orientation_error, quat_multip
 
 LIMIT_MARGIN = 0.12        # rad: repulsion starts this far from a position limit
 VELOCITY_SOFT = 0.85       # fraction of the velocity limit above which joints are braked
-_ZERO3 = np.zeros(3)
 
 
 def respect_joint_limits(panda: Panda, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -54,10 +57,11 @@ def respect_joint_limits(panda: Panda, q: np.ndarray, dq: np.ndarray, tau: np.nd
     ``LIMIT_MARGIN`` rad (damping only against motion towards the limit). Velocity: above
     ``VELOCITY_SOFT``·dq_max a strong viscous brake acts. Torque: clipped to ±tau_max.
     """
-    lo, hi, vsoft = panda.q_min + LIMIT_MARGIN, panda.q_max - LIMIT_MARGIN, VELOCITY_SOFT * panda.dq_max
     # the common case (far from every limit) is checked on plain floats: cheaper than numpy reductions
-    if not all(a < x < b and -s < v < s for x, v, a, b, s in zip(q.tolist(), dq.tolist(), lo.tolist(),
-                                                                      hi.tolist(), vsoft.tolist())):
+    m, k = LIMIT_MARGIN, VELOCITY_SOFT
+    if not all(a + m < x < b - m and -k * s < v < k * s for x, v, a, b, s in zip(
+            q.tolist(), dq.tolist(), panda.q_min.tolist(), panda.q_max.tolist(), panda.dq_max.tolist())):
+        lo, hi, vsoft = panda.q_min + LIMIT_MARGIN, panda.q_max - LIMIT_MARGIN, VELOCITY_SOFT * panda.dq_max
         scale = panda.tau_max / panda.tau_max.max()        # wrist joints are weaker
         pen_lo = np.minimum(q - lo, 0.0)        # <= 0: depth into the lower band
         pen_hi = np.maximum(q - hi, 0.0)        # >= 0: depth into the upper band
@@ -70,10 +74,11 @@ def respect_joint_limits(panda: Panda, q: np.ndarray, dq: np.ndarray, tau: np.nd
 def _task_inertia(J: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Λ, Nᵀ): task-space inertia Λ = (J M⁻¹ Jᵀ)⁻¹ and the dynamically consistent null-space
     projector Nᵀ = I − Jᵀ Λ J M⁻¹ (torques through it leave the end effector alone)."""
-    Minv = np.linalg.inv(M)
-    A = J @ Minv @ J.T
-    Lam = np.linalg.inv(A + 1e-6 * np.eye(A.shape[0]))   # tiny damping: finite near singularities
-    return Lam, np.eye(N_ARM) - J.T @ Lam @ J @ Minv
+    MinvJT = np.linalg.solve(M, J.T)                      # M⁻¹ Jᵀ (M symmetric: its transpose is J M⁻¹)
+    A = J @ MinvJT
+    A.flat[::A.shape[0] + 1] += 1e-6                      # tiny damping: finite near singularities
+    Lam = np.linalg.inv(A)
+    return Lam, np.eye(N_ARM) - (J.T @ Lam) @ MinvJT.T
 
 
 def critical_damping(stiffness: np.ndarray, inertia: np.ndarray, ratio: float = 1.0) -> np.ndarray:
@@ -87,13 +92,39 @@ def critical_damping(stiffness: np.ndarray, inertia: np.ndarray, ratio: float = 
     return (B * (2.0 * ratio * np.sqrt(np.maximum(w2, 0.0)))) @ B.T
 
 
+def diagonal_critical_damping(stiffness: np.ndarray, inertia: np.ndarray, ratio: float = 1.0) -> np.ndarray:
+    """:func:`critical_damping` for a diagonal stiffness ``diag(stiffness)`` with positive entries,
+    in one small eigendecomposition instead of a Cholesky, an inverse and one.
+
+    With S = diag(√k) and C = S⁻¹ Λ S⁻¹ = V diag(c) Vᵀ, the modes are S⁻¹V (unit stiffness, mass c,
+    ω = 1/√c), so D = S V diag(2 ratio √c) Vᵀ S (isotropic k: D = 2 ratio √k Λ^½).
+    ``LinAlgError`` if Λ is not positive definite, as there.
+    """
+    sk = np.sqrt(np.asarray(stiffness, dtype=float))
+    c, V = np.linalg.eigh(inertia / np.outer(sk, sk))
+    if not c.min() > 0:
+        raise np.linalg.LinAlgError("inertia is not positive definite")
+    SV = sk[:, None] * V
+    return (SV * (2.0 * ratio * np.sqrt(c))) @ SV.T
+
+
 def _bounded(v, limit: float) -> np.ndarray:
-    x, y, z = (float(c) for c in v)       # also rejects anything that is not 3 numbers
+    return np.array(_bounded_floats(v, limit))
+
+
+def _bounded_floats(v, limit: float) -> tuple[float, float, float]:
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v     # also rejects anything but 3 numbers
+    x, y, z = float(x), float(y), float(z)
     n = math.sqrt(x * x + y * y + z * z)
     if not math.isfinite(n):
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
     k = limit / n if n > limit else 1.0
-    return np.array([x * k, y * k, z * k])
+    return x * k, y * k, z * k
+
+
+def _three(v) -> tuple[float, float, float]:
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
+    return float(x), float(y), float(z)
 
 
 class TeachingController:
@@ -141,21 +172,27 @@ class TeachingController:
         r = p.read() if reading is None else reading
         if self.orientation is None:
             self.orientation = r.ee_orientation
-        J = p.jacobian(r.q)
-        wrench = np.empty(6)
-        wrench[:3] = -self.damping * r.ee_linear_velocity
+        J = p.jacobian_at(r)
         # inertia-dependent terms change with the configuration only: refreshing them every few ms is enough
         if self._NT is None or self._calls % self.dynamics_every == 0:
-            Lam, self._NT = _task_inertia(J, p.mass_matrix(r.q))
+            Lam, self._NT = _task_inertia(J, p.mass_matrix_at(r))
             if not self._fixed_rot_damping:
                 try:
-                    self._Dr = critical_damping(self.rot_stiffness * np.eye(3), Lam[3:, 3:])
+                    k = self.rot_stiffness
+                    self._Dr = (diagonal_critical_damping(np.full(3, k), Lam[3:, 3:]) if k > 0
+                                else critical_damping(k * np.eye(3), Lam[3:, 3:]))
                 except np.linalg.LinAlgError:
                     pass
         self._calls += 1
-        wrench[3:] = (self.rot_stiffness * orientation_error(self.orientation, r.ee_orientation)
-                      - self._Dr @ r.ee_angular_velocity)
-        tau = p.bias_torques(r) + J.T @ wrench - self.joint_damping * r.dq
+        # the wrench on Python floats: numpy's per-call overhead on 3-vectors exceeds the arithmetic
+        ux, uy, uz = r.ee_linear_velocity.tolist()
+        ex, ey, ez = orientation_error(self.orientation, r.ee_orientation).tolist()
+        mx, my, mz = (self._Dr @ r.ee_angular_velocity).tolist()
+        d, kr = -self.damping, self.rot_stiffness
+        wrench = np.array([d * ux, d * uy, d * uz, kr * ex - mx, kr * ey - my, kr * ez - mz])
+        tau = J.T @ wrench
+        tau += p.bias_torques(r)
+        tau -= self.joint_damping * r.dq
         if self.posture_stiffness > 0:
             tau += self._NT @ (self.posture_stiffness * (self.posture - r.q))
         return respect_joint_limits(p, r.q, r.dq, tau)
@@ -178,6 +215,8 @@ class CartesianImpedanceController:
         self.K = np.broadcast_to(np.asarray(stiffness, dtype=float), (3,)).copy()
         self.Kr = float(rot_stiffness)
         self._K6 = np.diag(np.concatenate([self.K, [self.Kr] * 3]))
+        self._k6 = np.diag(self._K6).copy()
+        self._k6_positive = bool(np.all(self._k6 > 0))      # then the faster, equivalent design applies
         self.damping_ratio = float(damping_ratio)
         self._fixed_damping = damping is not None or rot_damping is not None
         D = 2.0 * self.damping_ratio * np.sqrt(5.0 * self.K) if damping is None else np.broadcast_to(
@@ -214,38 +253,41 @@ class CartesianImpedanceController:
         """Torques (7,) for the next step tracking ``v_cmd`` (m/s) and ``omega_cmd`` (rad/s, default 0: hold)."""
         p = self.panda
         r = p.read() if reading is None else reading
-        v = _bounded(v_cmd, self.max_speed)
-        w = _ZERO3 if omega_cmd is None else _bounded(omega_cmd, self.max_angular_speed)
+        # the 3-vector maths below is on Python floats: numpy's per-call overhead exceeds the arithmetic
+        vx, vy, vz = _bounded_floats(v_cmd, self.max_speed)
+        wx, wy, wz = (0.0, 0.0, 0.0) if omega_cmd is None else _bounded_floats(omega_cmd, self.max_angular_speed)
         # integrate the desired pose, never leading the measured pose by more than the bound
-        lead = self.x_d + v * dt - r.ee_position
-        n = math.sqrt(float(lead @ lead))
+        (px, py, pz), (dx, dy, dz) = r.ee_position.tolist(), _three(self.x_d)
+        lx, ly, lz = dx + vx * dt - px, dy + vy * dt - py, dz + vz * dt - pz
+        n = math.sqrt(lx * lx + ly * ly + lz * lz)
         if n > self.max_pose_error:
-            lead *= self.max_pose_error / n
-        self.x_d = r.ee_position + lead
-        ang = math.sqrt(float(w @ w)) * dt
+            k = self.max_pose_error / n
+            lx, ly, lz = lx * k, ly * k, lz * k
+        self.x_d = np.array([px + lx, py + ly, pz + lz])
+        ang = math.sqrt(wx * wx + wy * wy + wz * wz) * dt
         if ang > 0:
             sa = math.sin(ang / 2) / (ang / dt)
-            self.q_d = quat_multiply([w[0] * sa, w[1] * sa, w[2] * sa, math.cos(ang / 2)], self.q_d)
+            self.q_d = quat_multiply([wx * sa, wy * sa, wz * sa, math.cos(ang / 2)], self.q_d)
             self.q_d /= np.linalg.norm(self.q_d)
-        e_r = orientation_error(self.q_d, r.ee_orientation)
-        na = math.sqrt(float(e_r @ e_r))
+        ex, ey, ez = orientation_error(self.q_d, r.ee_orientation).tolist()
+        na = math.sqrt(ex * ex + ey * ey + ez * ez)
         if na > self.max_angle_error:      # same anti-windup for orientation
-            e_r *= self.max_angle_error / na
-        J = p.jacobian(r.q)
+            k = self.max_angle_error / na
+            ex, ey, ez = ex * k, ey * k, ez * k
+        J = p.jacobian_at(r)
         if self._NT is None or self._calls % self.dynamics_every == 0:
-            Lam, self._NT = _task_inertia(J, p.mass_matrix(r.q))
+            Lam, self._NT = _task_inertia(J, p.mass_matrix_at(r))
             if not self._fixed_damping:
                 try:
-                    self._D6 = critical_damping(self._K6, Lam, self.damping_ratio)
+                    self._D6 = (diagonal_critical_damping(self._k6, Lam, self.damping_ratio) if self._k6_positive
+                                else critical_damping(self._K6, Lam, self.damping_ratio))
                 except np.linalg.LinAlgError:      # Λ not positive definite (singular pose): keep the last one
                     pass
         self._calls += 1
-        err = np.empty(6)
-        err[:3] = v - r.ee_linear_velocity
-        err[3:] = w - r.ee_angular_velocity
-        wrench = self._D6 @ err
-        wrench[:3] += self.K * lead
-        wrench[3:] += self.Kr * e_r
+        (ux, uy, uz), (ox, oy, oz) = r.ee_linear_velocity.tolist(), r.ee_angular_velocity.tolist()
+        (kx, ky, kz), kr = self.K.tolist(), self.Kr
+        wrench = self._D6 @ np.array([vx - ux, vy - uy, vz - uz, wx - ox, wy - oy, wz - oz])
+        wrench += [kx * lx, ky * ly, kz * lz, kr * ex, kr * ey, kr * ez]
         tau = p.bias_torques(r) + J.T @ wrench + self._NT @ (self.Kn * (self.posture - r.q) - self.Dn * r.dq)
         return respect_joint_limits(p, r.q, r.dq, tau)
 

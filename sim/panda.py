@@ -12,6 +12,13 @@ Every PyBullet pitfall of the arm is handled here so that controllers never meet
 * ``applyExternalForce`` lasts one simulation step: :meth:`Panda.apply_external_force` must be
   called every step the force should act.
 * The end effector is link 11, ``panda_grasptarget`` (between the finger tips).
+* In DIRECT mode the URDF is loaded without its visual meshes: nothing renders there (an offscreen
+  ``getCameraImage`` would show the collision meshes), and parsing them is 90 % of the load time
+  (0.2 s of 0.22 s); dynamics and collision shapes are the same.
+
+Speed (the per-step path of a 1 kHz loop): :meth:`Panda.read` makes two PyBullet queries and
+:meth:`Panda.reapply_torques` re-sends the last command without re-validating it; the dynamics
+calls take the 9-joint lists a reading already holds (``*_at(reading)``), never re-querying.
 
 The fingers are not part of the arm's control: a PyBullet position motor holds them at a fixed
 opening, so controllers only ever deal with the 7 arm joints.
@@ -58,6 +65,8 @@ DOWN_ORIENTATION = np.array(pb.getQuaternionFromEuler([np.pi, 0.0, 0.0]))
 
 def _floats(v: Sequence[float]) -> list[float]:
     """Plain Python floats: PyBullet's dynamics calls crash on numpy input."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()           # iterating an array makes numpy scalars, 5x slower to convert
     return [float(x) for x in v]
 
 
@@ -83,8 +92,11 @@ class Panda:
         self.client = client
         self.clock = clock            # sim time source for state(); World passes its own
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
-        self.body = pb.loadURDF(URDF, _floats(base_position), useFixedBase=True,
-                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        flags = pb.URDF_USE_INERTIA_FROM_FILE
+        if pb.getConnectionInfo(physicsClientId=client).get("connectionMethod") == pb.DIRECT:
+            flags |= pb.URDF_IGNORE_VISUAL_SHAPES      # headless: nothing draws them
+        self.body = pb.loadURDF(URDF, _floats(base_position), useFixedBase=True, flags=flags,
+                                physicsClientId=client)
         self.joint_names = [pb.getJointInfo(self.body, j, physicsClientId=client)[1].decode()
                             for j in ARM_JOINTS]
         self.link_names = ["panda_link0"] + [
@@ -100,6 +112,7 @@ class Panda:
         self._fingers = [FINGER_OPENING, FINGER_OPENING]
         self._finger_velocities = [0.0, 0.0]
         self.last_torques = np.zeros(N_ARM)
+        self._last_torque_list: list[float] | None = None    # what reapply_torques sends
         self.reset_joints(q0)
 
     # ------------------------------------------------------------ state
@@ -127,6 +140,8 @@ class Panda:
         """
         if q is None:
             return [x[0] for x in pb.getJointStates(self.body, MOVABLE_JOINTS, physicsClientId=self.client)]
+        if isinstance(q, np.ndarray):
+            return [float(x) for x in q.tolist()] + self._fingers      # tolist: no numpy scalars
         return [float(x) for x in q] + self._fingers
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -145,15 +160,21 @@ class Panda:
         s = pb.getJointStates(self.body, MOVABLE_JOINTS, physicsClientId=self.client)
         q9, dq9 = [x[0] for x in s], [x[1] for x in s]
         self._fingers, self._finger_velocities = q9[N_ARM:], dq9[N_ARM:]
-        ls = pb.getLinkState(self.body, EE_LINK, computeLinkVelocity=1, computeForwardKinematics=1,
-                             physicsClientId=self.client)
-        return PandaReading(np.array(q9[:N_ARM]), np.array(dq9[:N_ARM]), np.array(ls[4]), np.array(ls[5]),
+        ls = pb.getLinkState(self.body, EE_LINK, 1, 1, physicsClientId=self.client)   # with velocity, with FK
+        qdq = np.array((q9[:N_ARM], dq9[:N_ARM]))           # one array for both: fewer numpy calls per tick
+        return PandaReading(qdq[0], qdq[1], np.array(ls[4]), np.array(ls[5]),
                             np.array(ls[6]), np.array(ls[7]), q9, dq9)
 
     # ------------------------------------------------------------ kinematics and dynamics
     def jacobian(self, q: Sequence[float] | None = None) -> np.ndarray:
         """(6, 7) geometric Jacobian of the end effector (rows: linear, angular) at ``q`` (default: now)."""
-        q9 = self._q9(q)
+        return self._jacobian9(self._q9(q))
+
+    def jacobian_at(self, reading: PandaReading) -> np.ndarray:
+        """The same at the configuration of ``reading`` (no query, no conversion: for control ticks)."""
+        return self._jacobian9(reading.q9)
+
+    def _jacobian9(self, q9: list[float]) -> np.ndarray:
         zeros = [0.0] * 9
         jl, ja = pb.calculateJacobian(self.body, EE_LINK, [0.0, 0.0, 0.0], q9, zeros, zeros,
                                       physicsClientId=self.client)
@@ -162,6 +183,10 @@ class Panda:
     def mass_matrix(self, q: Sequence[float] | None = None) -> np.ndarray:
         """(7, 7) joint-space inertia of the arm at ``q``."""
         return np.array(pb.calculateMassMatrix(self.body, self._q9(q), physicsClientId=self.client))[:N_ARM, :N_ARM]
+
+    def mass_matrix_at(self, reading: PandaReading) -> np.ndarray:
+        """The same at the configuration of ``reading``."""
+        return np.array(pb.calculateMassMatrix(self.body, reading.q9, physicsClientId=self.client))[:N_ARM, :N_ARM]
 
     def gravity_torques(self, q: Sequence[float] | None = None) -> np.ndarray:
         """(7,) torques that hold the arm still against gravity at ``q``."""
@@ -191,10 +216,23 @@ class Panda:
         if not self._torque_mode:
             self._enter_torque_mode()
         tau = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
-        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=tau.tolist(),
+        self._last_torque_list = tau.tolist()
+        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=self._last_torque_list,
                                      physicsClientId=self.client)
         self.last_torques = tau
         return tau
+
+    def reapply_torques(self) -> None:
+        """Command the torques of the last :meth:`apply_torques` again for the next step.
+
+        For a controller slower than the physics (torques held between its ticks): PyBullet forgets
+        torques after one step, and re-sending the already checked and clipped list costs a quarter
+        of a full :meth:`apply_torques`. ``RuntimeError`` if no torques were applied yet.
+        """
+        if self._last_torque_list is None:
+            raise RuntimeError("reapply_torques before any apply_torques")
+        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=self._last_torque_list,
+                                     physicsClientId=self.client)
 
     def _enter_torque_mode(self) -> None:
         c = self.client
@@ -211,11 +249,13 @@ class Panda:
         ``at``: the end-effector position if the caller has it (saves a query), else looked up.
         """
         f = _floats(force)
-        if len(f) != 3 or not all(math.isfinite(x) for x in f):
+        if len(f) != 3 or not (math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])):
             raise ValueError(f"expected a finite 3-D force, got {force!r}")
         if at is None:
             at = pb.getLinkState(self.body, EE_LINK, computeForwardKinematics=1, physicsClientId=self.client)[4]
-        pb.applyExternalForce(self.body, EE_LINK, f, _floats(at), pb.WORLD_FRAME, physicsClientId=self.client)
+        else:
+            at = _floats(at)
+        pb.applyExternalForce(self.body, EE_LINK, f, at, pb.WORLD_FRAME, physicsClientId=self.client)
 
     # ------------------------------------------------------------ posing
     def reset_to_ee(self, position: Sequence[float], orientation: Sequence[float] | None = None,
@@ -258,7 +298,10 @@ class Panda:
         """
         if t is None:
             t = self.clock() if self.clock is not None else 0.0
-        r = self.read()
+        return self.state_of(self.read(), seq, t)
+
+    def state_of(self, r: PandaReading, seq: int, t: float) -> RobotState:
+        """The ``lfd.RobotState`` of a reading taken at sim time ``t`` (this step's: no second query)."""
         return RobotState(t=t, seq=seq, joint_names=list(self.joint_names), q=r.q.tolist(), dq=r.dq.tolist(),
                           tau=self.last_torques.tolist(), ee_position=r.ee_position.tolist(),
                           ee_orientation=r.ee_orientation.tolist(),
@@ -288,8 +331,8 @@ class Panda:
 
 def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     """Hamilton product of quaternions in (x, y, z, w) order."""
-    ax, ay, az, aw = (float(x) for x in a)
-    bx, by, bz, bw = (float(x) for x in b)
+    ax, ay, az, aw = _four(a)
+    bx, by, bz, bw = _four(b)
     return np.array([aw * bx + ax * bw + ay * bz - az * by,
                      aw * by - ax * bz + ay * bw + az * bx,
                      aw * bz + ax * by - ay * bx + az * bw,
@@ -302,8 +345,9 @@ def orientation_error(desired: Sequence[float], current: Sequence[float]) -> np.
     Scalar arithmetic on purpose: this runs every control tick and numpy's per-call overhead on
     4-vectors costs more than the maths.
     """
-    ax, ay, az, aw = (float(x) for x in desired)
-    bx, by, bz, bw = (-float(current[0]), -float(current[1]), -float(current[2]), float(current[3]))
+    ax, ay, az, aw = _four(desired)
+    bx, by, bz, bw = _four(current)
+    bx, by, bz = -bx, -by, -bz
     x = aw * bx + ax * bw + ay * bz - az * by
     y = aw * by - ax * bz + ay * bw + az * bx
     z = aw * bz + ax * by - ay * bx + az * bw
@@ -315,3 +359,9 @@ def orientation_error(desired: Sequence[float], current: Sequence[float]) -> np.
         return np.zeros(3)
     k = 2.0 * math.atan2(s, w) / s
     return np.array([x * k, y * k, z * k])
+
+
+def _four(v: Sequence[float]) -> tuple[float, float, float, float]:
+    """A quaternion's 4 components as Python floats (``tolist`` first: numpy scalars are slow)."""
+    x, y, z, w = v.tolist() if isinstance(v, np.ndarray) else v
+    return float(x), float(y), float(z), float(w)

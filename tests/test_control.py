@@ -134,3 +134,16 @@ def test_joint_limit_guard_pushes_back_and_brakes(world):
     tau = respect_joint_limits(p, READY_Q, dq, np.zeros(7))
     assert tau[0] < 0
     assert np.all(np.abs(respect_joint_limits(p, READY_Q, np.zeros(7), np.full(7, 1e3))) <= p.tau_max)
+
+
+def test_diagonal_damping_design_equals_the_general_one():
+    from sim.control import critical_damping, diagonal_critical_damping
+    rng = np.random.default_rng(2)
+    for n in (3, 6, 6, 3, 6):
+        A = rng.normal(size=(n, n))
+        lam = A @ A.T + 0.05 * np.eye(n)
+        k = rng.uniform(1.0, 1000.0, n)
+        np.testing.assert_allclose(diagonal_critical_damping(k, lam, 0.7), critical_damping(np.diag(k), lam, 0.7),
+                                   rtol=1e-9, atol=1e-9 * np.abs(critical_damping(np.diag(k), lam, 0.7)).max())
+    with pytest.raises(np.linalg.LinAlgError):
+        diagonal_critical_damping(np.ones(3), -np.eye(3))

@@ -133,3 +133,47 @@ def test_link_transforms_chain_to_the_end_effector(panda):
     pos, orn = panda.ee_pose()
     assert np.allclose(world_pose[EE_FRAME][0], pos, atol=1e-6)
     assert np.linalg.norm(orientation_error(world_pose[EE_FRAME][1], orn)) < 1e-6
+
+
+def test_fast_paths_give_the_same_numbers_as_the_plain_calls(panda, world):
+    rng = np.random.default_rng(3)
+    panda.reset_joints(READY_Q + rng.uniform(-0.2, 0.2, 7), rng.uniform(-0.3, 0.3, 7))
+    r = panda.read()
+    assert np.array_equal(panda.jacobian_at(r), panda.jacobian(r.q))
+    assert np.array_equal(panda.mass_matrix_at(r), panda.mass_matrix(r.q))
+    assert panda.state_of(r, 7, 1.25) == panda.state(7, 1.25)
+    # numpy or list quaternions: the same scalar arithmetic
+    a, b = rng.normal(size=4), rng.normal(size=4)
+    assert np.array_equal(orientation_error(a / np.linalg.norm(a), b / np.linalg.norm(b)),
+                          orientation_error(list(a / np.linalg.norm(a)), tuple(b / np.linalg.norm(b))))
+
+
+def test_reapplied_torques_act_like_applied_ones():
+    """Held torques re-sent with reapply_torques move the arm exactly as the full call every step."""
+    with World() as a, World() as b:
+        tau = a.panda.gravity_torques() + np.array([2.0, -1.0, 0.5, 1.0, 0.2, -0.2, 0.1])
+        for k in range(50):
+            a.panda.apply_torques(tau)
+            b.panda.apply_torques(tau) if k == 0 else b.panda.reapply_torques()
+            a.step()
+            b.step()
+        qa, qb = a.panda.joint_state()[0], b.panda.joint_state()[0]
+        assert np.abs(qa - READY_Q).max() > 1e-4          # the torques did move the arm
+        assert np.array_equal(qa, qb)
+        assert np.array_equal(b.panda.last_torques, a.panda.last_torques)
+
+
+def test_reapply_before_any_torques_is_an_error():
+    with World() as w:
+        with pytest.raises(RuntimeError, match="before any apply_torques"):
+            w.panda.reapply_torques()
+
+
+def test_direct_mode_skips_visual_meshes_only():
+    """DIRECT loads no visual meshes (nothing renders there); dynamics and collision shapes are the URDF's."""
+    with World() as w:
+        p = w.panda
+        files = [v[4].decode() for v in pb.getVisualShapeData(p.body, physicsClientId=w.client)]
+        assert not any("/visual/" in f for f in files)      # PyBullet shows the collision meshes instead
+        assert pb.getDynamicsInfo(p.body, 3, physicsClientId=w.client)[0] == pytest.approx(2.08)   # link mass
+        assert len(pb.getCollisionShapeData(p.body, 3, physicsClientId=w.client)) >= 1
