@@ -1,0 +1,146 @@
+"""The training loop shared by every model: AdamW, an exponential learning-rate schedule, early
+stopping that keeps the best parameters, fixed seeds and a progress bar.
+
+Models supply a ``loss_fn(iteration) -> scalar tensor`` (the iteration index lets them draw their own
+mini-batch or change a curriculum); ``optimise`` does the rest.
+
+Learning-rate schedule: ``lr_k = lr · lr_decay ** (k // lr_decay_every)``. The paper states "AdamW,
+lr 1e-5, decay 0.99" without saying what decays; we read it as an exponential learning-rate decay of
+0.99 applied every ``lr_decay_every = 20`` iterations (over 2000 iterations the rate ends at
+0.99**100 ≈ 0.37 of its start; a per-iteration 0.99 would leave 2e-9 of it, i.e. training would stop
+after a few hundred steps). AdamW's own ``weight_decay`` is a separate field.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+
+from sim.progress import Progress
+
+
+@dataclass
+class TrainSettings:
+    lr: float = 1e-2
+    iterations: int = 1000
+    batch: int | None = None          # samples per velocity mini-batch; None = full batch
+    weight_decay: float = 0.0         # AdamW decoupled weight decay
+    lr_decay: float = 0.99            # multiplicative factor ...
+    lr_decay_every: int = 4           # ... applied every this many iterations
+    seed: int = 0
+    patience: int = 300               # stop after this many iterations without improvement ...
+    tolerance: float = 1e-4           # ... where improvement means loss < best · (1 − tolerance)
+    # Second phase (models that support it): velocity loss + rollout_weight · multiple-shooting
+    # position loss, for rollout_iterations more iterations starting at rollout_lr. It is a separate
+    # optimise() run, so "best parameters" always compare losses of the same definition.
+    rollout_iterations: int = 100
+    rollout_lr: float = 5e-3
+    rollout_weight: float = 2.0
+    rollout_horizon: int = 20         # integration steps per shooting segment
+    rollout_segments: int = 1024      # shooting segments per iteration (drawn along the demos)
+    grad_clip: float | None = 10.0    # max gradient norm (None = no clipping)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainSettings":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown training settings: {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS: dict[str, TrainSettings] = {
+    # Tuned on LASA (protocol lasa-v1, all 30 shapes): 1000 full-batch velocity iterations at lr
+    # 1e-2 decaying ×0.99 every 4 iterations, then 100 iterations of velocity + 2 × rollout loss at
+    # lr 5e-3. Measured: mean SEA 131.5 mm², Vrmse 5.98 mm/s, DTWD 1.47 mm, convergence 1.0 on
+    # every shape, median 10.5 s of training per shape (one thread).
+    "fast": TrainSettings(),
+    # 50 % more rollout iterations at a gentler rate: SEA 113.3, Vrmse 5.84, DTWD 1.26,
+    # convergence 1.0 on every shape, but ~16 s per shape.
+    "accurate": TrainSettings(rollout_iterations=150, rollout_lr=3e-3),
+    # The paper's settings (Sec. IV): AdamW, lr 1e-5, decay 0.99 (read as lr ×0.99 every 20
+    # iterations, see the module docstring), 2000 iterations, batch 64, velocity loss (eq. 3) only,
+    # no early stopping; weight decay is AdamW's usual 1e-2 (the paper does not give one).
+    "paper": TrainSettings(lr=1e-5, iterations=2000, batch=64, weight_decay=1e-2, lr_decay=0.99,
+                           lr_decay_every=20, patience=2000, tolerance=0.0, rollout_iterations=0,
+                           grad_clip=None),
+}
+
+
+def preset(name: str, **overrides) -> TrainSettings:
+    """A copy of a named preset with some fields replaced (e.g. ``preset("fast", seed=3)``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+    return replace(PRESETS[name], **overrides)
+
+
+def set_seed(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+@dataclass
+class OptimiseResult:
+    iterations: int
+    final_loss: float
+    best_loss: float
+    seconds: float
+    history: list[float] = field(default_factory=list)
+
+
+def optimise(params: Iterable[torch.nn.Parameter] | torch.nn.Module,
+             loss_fn: Callable[[int], torch.Tensor], settings: TrainSettings, label: str,
+             progress: bool = True) -> OptimiseResult:
+    """Minimise ``loss_fn`` with AdamW; on return the parameters hold the best values seen.
+
+    The loss of iteration k is evaluated with the parameters *before* step k, so "best" refers to
+    parameters actually evaluated. A non-finite loss stops training (the best parameters are kept).
+    """
+    params = list(params.parameters()) if isinstance(params, torch.nn.Module) else list(params)
+    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+    every = max(int(settings.lr_decay_every), 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: settings.lr_decay ** (k // every))
+    best, best_state, since_best = math.inf, [p.detach().clone() for p in params], 0
+    history: list[float] = []
+    t0 = time.monotonic()
+    k = 0
+    with Progress(settings.iterations, label, enabled=progress) as bar:
+        for k in range(settings.iterations):
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(k)
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                break
+            history.append(value)
+            if value < best * (1.0 - settings.tolerance) or best == math.inf:
+                since_best = 0
+            else:
+                since_best += 1
+            if value < best:
+                best = value
+                best_state = [p.detach().clone() for p in params]
+            if since_best >= settings.patience:
+                break
+            loss.backward()
+            if settings.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
+            opt.step()
+            sched.step()
+            bar.update(1, postfix=f"loss {value:.3e}")
+    with torch.no_grad():
+        for p, b in zip(params, best_state):
+            p.copy_(b)
+    return OptimiseResult(iterations=len(history), final_loss=history[-1] if history else math.nan,
+                          best_loss=best, seconds=time.monotonic() - t0, history=history)
+
+
+__all__ = ["TrainSettings", "PRESETS", "preset", "set_seed", "OptimiseResult", "optimise"]
