@@ -1,0 +1,177 @@
+"""Synthetic periodic demonstrations made in code: planar closed curves and demos that converge onto them.
+
+Shapes (``CYCLES``), all in metres, about 0.15-0.2 m across, centred away from the origin on purpose:
+
+- ``ellipse``: a tilted ellipse (convex, smooth);
+- ``bean``: a kidney shape, non-convex (its curvature changes sign on the dent) but star-shaped;
+- ``square``: a square with rounded, near-sharp corners (corner radius 8 % of the side).
+
+:func:`reference_cycle` gives the exact curve, arclength-sampled; :func:`make_cycle_demos` gives
+demonstrations as a human would record them: each starts off the cycle (alternately inside and
+outside), converges onto it within about half a revolution, then goes round for 2-3 revolutions in
+total, slowing down in tight turns, with per-demo speed variation, a smooth few-mm wobble, sensor
+noise and 100 Hz time stamps with jitter. ``lifted=True`` puts the planar loop on the curved surface
+``z = dome_height(x, y)`` (the massage-like 3-D case).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from learn.data import Demos, validate
+
+CYCLES = ("ellipse", "bean", "square")
+
+_CENTRE = np.array([0.45, 0.05])      # where the shapes sit (m), like a spot on a table
+_PERIOD = 4.0                         # nominal time for one revolution (s)
+_RATE = 100.0                         # nominal sample rate (Hz)
+
+
+# ---------------------------------------------------------------- exact shapes
+def _ellipse(u: np.ndarray) -> np.ndarray:
+    a, b, tilt = 0.10, 0.06, np.deg2rad(25.0)
+    p = np.stack([a * np.cos(u), b * np.sin(u)], axis=1)
+    c, s = np.cos(tilt), np.sin(tilt)
+    return p @ np.array([[c, s], [-s, c]])
+
+
+def _bean(u: np.ndarray) -> np.ndarray:
+    # polar r(u) with a dent at the top: curvature changes sign there (non-convex), r > 0 (star-shaped)
+    r = 0.08 * (1.0 + 0.18 * np.cos(2 * u) - 0.22 * np.exp(-((np.angle(np.exp(1j * (u - np.pi / 2)))) ** 2) / 0.25))
+    return np.stack([1.15 * r * np.cos(u), r * np.sin(u)], axis=1)
+
+
+def _square(u: np.ndarray) -> np.ndarray:
+    # rounded square by arclength: 4 straight sides + 4 quarter circles of radius rc
+    half, rc = 0.08, 0.08 * 2 * 0.08          # side 0.16 m, corner radius 8 % of the side
+    straight = 2 * (half - rc)
+    seg = np.array([straight, np.pi / 2 * rc] * 4)
+    total = seg.sum()
+    s = np.mod(u / (2 * np.pi), 1.0) * total
+    ends = np.cumsum(seg)
+    k = np.searchsorted(ends, s, side="right").clip(0, 7)
+    local = s - (ends[k] - seg[k])
+    out = np.empty((len(u), 2))
+    for side in range(4):
+        rot = np.array([[np.cos(side * np.pi / 2), -np.sin(side * np.pi / 2)],
+                        [np.sin(side * np.pi / 2), np.cos(side * np.pi / 2)]])
+        m = k == 2 * side                       # straight side x = half, y from -(half-rc) up
+        p = np.stack([np.full(m.sum(), half), -(half - rc) + local[m]], axis=1)
+        out[m] = p @ rot.T
+        m = k == 2 * side + 1                   # corner arc centred at (half-rc, half-rc)
+        ang = local[m] / rc
+        p = np.stack([(half - rc) + rc * np.cos(ang), (half - rc) + rc * np.sin(ang)], axis=1)
+        out[m] = p @ rot.T
+    return out
+
+
+_SHAPES = {"ellipse": _ellipse, "bean": _bean, "square": _square}
+
+
+def _check(name: str) -> None:
+    if name not in _SHAPES:
+        raise ValueError(f"unknown cycle {name!r} (known: {', '.join(CYCLES)})")
+
+
+def dome_height(xy: np.ndarray) -> np.ndarray:
+    """Height (m) of the curved surface the lifted loops lie on: a dome of radius 0.2 m over the shapes."""
+    R, top = 0.20, 0.30
+    d2 = ((np.asarray(xy) - _CENTRE) ** 2).sum(axis=-1)
+    return top + np.sqrt(np.maximum(R * R - d2, 0.0)) - R
+
+
+def _dense(name: str, n: int = 20000) -> np.ndarray:
+    """The curve sampled finely in its own parameter, counter-clockwise, no repeated end point."""
+    return _CENTRE + _SHAPES[name](np.linspace(0.0, 2 * np.pi, n, endpoint=False))
+
+
+def _resample(p: np.ndarray, n: int) -> np.ndarray:
+    """Arclength-uniform resampling of the closed polyline ``p`` to ``n`` points."""
+    q = np.vstack([p, p[:1]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    u = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.stack([np.interp(u, s, q[:, j]) for j in range(p.shape[1])], axis=1)
+
+
+def reference_cycle(name: str, n: int = 400, lifted: bool = False) -> np.ndarray:
+    """The exact closed curve ``name`` as (n, 2) points (or (n, 3) on the dome), arclength-sampled,
+    in the demonstrated direction of travel (counter-clockwise), first point not repeated."""
+    _check(name)
+    if n < 3:
+        raise ValueError(f"reference_cycle: need n >= 3 points, got {n}")
+    p = _resample(_dense(name), n)
+    return np.column_stack([p, dome_height(p)]) if lifted else p
+
+
+def cycle_size(name: str) -> float:
+    """The size the periodic benchmark measures errors against: the larger side of the bounding box (m)."""
+    p = reference_cycle(name, 2000)
+    return float((p.max(axis=0) - p.min(axis=0)).max())
+
+
+# ---------------------------------------------------------------- demonstrations
+def make_cycle_demos(name: str, n_demos: int = 3, loops: tuple[float, float] = (2.0, 3.0),
+                     noise: float = 0.0005, seed: int = 0, lifted: bool = False) -> Demos:
+    """``n_demos`` demonstrations of cycle ``name`` (kind="periodic", metres, seconds).
+
+    Demo i starts off the cycle (even i inside at 45-70 % of the radius, odd i outside at 135-160 %),
+    converges onto it (radial offset decaying with time constant ~0.12 of a period), and goes round
+    ``U(loops)`` revolutions in total. ``noise`` is the std of white position noise (m).
+    """
+    _check(name)
+    if n_demos < 1:
+        raise ValueError(f"make_cycle_demos: need n_demos >= 1, got {n_demos}")
+    if not (0 < loops[0] <= loops[1]):
+        raise ValueError(f"make_cycle_demos: loops must be 0 < lo <= hi, got {loops}")
+    rng = np.random.default_rng(seed)
+    curve = _resample(_dense(name), 4000) - _CENTRE        # arclength-uniform, relative to centre
+    seg = np.linalg.norm(np.roll(curve, -1, axis=0) - curve, axis=1)
+    length = seg.sum()
+    # slow down in tight turns as people do: speed ∝ 1 / sqrt(1 + κ·L/8) (κ from the turning angle)
+    tang = np.roll(curve, -1, axis=0) - curve
+    turn = np.abs(np.angle(np.exp(1j * (np.arctan2(tang[:, 1], tang[:, 0])
+                                        - np.arctan2(np.roll(tang, 1, axis=0)[:, 1], np.roll(tang, 1, axis=0)[:, 0])))))
+    kappa = np.convolve(np.r_[turn[-15:], turn, turn[:15]], np.ones(31) / 31, mode="valid") / seg
+    rel_speed = 1.0 / np.sqrt(1.0 + kappa * length / 8.0)
+    # time per unit arclength so that one revolution takes _PERIOD at the nominal speed
+    dt_ds = 1.0 / rel_speed
+    dt_ds *= _PERIOD / (dt_ds * seg).sum()
+    s_nodes = np.concatenate([[0.0], np.cumsum(seg)])
+    t_nodes = np.concatenate([[0.0], np.cumsum(dt_ds * seg)])         # time along one revolution
+
+    xs, ts = [], []
+    for i in range(n_demos):
+        revs = rng.uniform(*loops)
+        speed = rng.uniform(0.9, 1.1)                  # per-demo tempo
+        period = _PERIOD / speed
+        phase0 = rng.uniform(0.0, 1.0)                 # start angle, as a fraction of a revolution
+        duration = revs * period
+        n = int(duration * _RATE)
+        t = np.arange(n) / _RATE + rng.normal(0.0, 0.0005, n).clip(-0.002, 0.002)
+        t[0] = 0.0
+        frac = phase0 + t / period                     # revolutions travelled (time-parametrised)
+        tau = np.interp(np.mod(frac, 1.0) * _PERIOD, t_nodes, s_nodes)       # arclength reached
+        base = np.stack([np.interp(tau, s_nodes, np.r_[curve[:, j], curve[0, j]]) for j in range(2)], axis=1)
+        start_factor = rng.uniform(0.45, 0.70) if i % 2 == 0 else rng.uniform(1.35, 1.60)
+        radial = 1.0 + (start_factor - 1.0) * np.exp(-t / (0.12 * period))
+        wobble = _smooth_noise(rng, t, 0.0015, 1.5)    # slow lateral wander, metres
+        x = radial[:, None] * base + wobble + rng.normal(0.0, noise, (n, 2)) + _CENTRE
+        if lifted:
+            x = np.column_stack([x, dome_height(x) + rng.normal(0.0, noise, n)])
+        xs.append(x)
+        ts.append(t)
+    meta = {"task": f"synthetic:{name}", "units": "m", "shape": name, "lifted": lifted,
+            "size": cycle_size(name), "nominal_period": _PERIOD, "seed": seed}
+    return validate(Demos(x=xs, t=ts, source=f"synthetic:{name}", kind="periodic", meta=meta))
+
+
+def _smooth_noise(rng: np.random.Generator, t: np.ndarray, amplitude: float, freq: float) -> np.ndarray:
+    """A smooth 2-D wander: a few random sinusoids below ``freq`` Hz, std about ``amplitude``."""
+    out = np.zeros((len(t), 2))
+    for _ in range(4):
+        f = rng.uniform(0.2, freq)
+        out += rng.normal(0.0, amplitude / 2, 2) * np.sin(2 * np.pi * f * t[:, None] + rng.uniform(0, 2 * np.pi, 2))
+    return out
+
+
+__all__ = ["CYCLES", "reference_cycle", "make_cycle_demos", "cycle_size", "dome_height"]
