@@ -37,7 +37,8 @@ def save(path: str | Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) 
     path = Path(path)
     index, blobs, offset = {}, [], 0
     for name, a in arrays.items():
-        a = np.ascontiguousarray(a)
+        a = np.asarray(a)
+        a = a if a.flags.c_contiguous else a.copy()   # not ascontiguousarray: it turns 0-d into (1,)
         if a.dtype.name not in _DTYPES:
             raise TypeError(f"array {name!r}: dtype {a.dtype} not storable")
         b = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()

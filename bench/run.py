@@ -1,0 +1,120 @@
+"""``python -m bench.run`` (``make bench``): every benchmark suite in order, then ``bench/results/README.md``.
+
+The registry is an explicit list. A suite is a function ``run(out_dir) -> str | dict | None`` that
+writes its own ``<name>.json`` and ``<name>.md`` into ``out_dir``; the README gathers the Markdown
+each suite wrote (or returned, if it returned a string). A suite whose module is not there yet is
+skipped with a clear message; a suite that fails is reported and the others still run (exit 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+OUT_DIR = Path("bench/results")
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    module: str
+    function: str
+    markdown: tuple[str, ...]     # the .md files it writes, in README order
+
+
+def _learn_lasa(out_dir: Path):
+    from learn.bench import run_lasa
+    return run_lasa(out_dir=out_dir)
+
+
+def _learn_periodic(out_dir: Path):
+    from learn.bench import run_periodic
+    return run_periodic(out_dir=out_dir)
+
+
+SUITES: list[Suite] = [
+    Suite("learn: LASA (lasa-v1)", "bench.run", "_learn_lasa", ("lasa.md",)),
+    Suite("learn: periodic", "bench.run", "_learn_periodic", ("periodic.md",)),
+    Suite("collect: recording", "collect.bench", "run", ("collect.md",)),
+    Suite("serve: closed loop", "serve.bench", "run", ("serve.md",)),
+]
+
+
+def _resolve(suite: Suite) -> Callable | None:
+    try:
+        module = importlib.import_module(suite.module)
+    except ModuleNotFoundError as e:
+        if e.name == suite.module:
+            return None
+        raise
+    return getattr(module, suite.function, None)
+
+
+def run_suites(suites: list[Suite], out_dir: Path) -> tuple[list[str], bool]:
+    """Run ``suites``; returns (README sections, all ok)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sections, ok = [], True
+    claimed: set[Path] = set()           # Markdown files already gathered under an earlier suite
+    for suite in suites:
+        fn = _resolve(suite)
+        if fn is None:
+            msg = f"skipped: module {suite.module} (function {suite.function}) does not exist yet"
+            print(f"bench: {suite.name}: {msg}", file=sys.stderr)
+            sections.append(f"## {suite.name}\n\n_{msg}._")
+            continue
+        print(f"bench: {suite.name} ...", file=sys.stderr)
+        t0 = time.time()
+        try:
+            returned = fn(out_dir)
+        except Exception as e:  # one broken suite must not hide the others' results
+            ok = False
+            traceback.print_exc()
+            sections.append(f"## {suite.name}\n\n_failed: {type(e).__name__}: {e}_")
+            continue
+        seconds = time.time() - t0
+        parts = [returned] if isinstance(returned, str) else []
+        declared = [out_dir / m for m in suite.markdown]
+        fresh = sorted((p for p in out_dir.glob("*.md")
+                        if p.name != "README.md" and p not in claimed and p.stat().st_mtime >= t0),
+                       key=lambda p: p.stat().st_mtime)
+        for md in declared + [p for p in fresh if p not in declared]:
+            text = md.read_text().strip() if md.exists() else ""
+            claimed.add(md)
+            if text and text not in parts:
+                parts.append(text)
+        body = "\n\n".join(parts) if parts else "_no Markdown table written_"
+        sections.append(f"## {suite.name} ({seconds:.0f} s)\n\n{body}")
+    return sections, ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default=str(OUT_DIR))
+    p.add_argument("--only", nargs="+", metavar="NAME", help="run only suites whose name contains one of these")
+    a = p.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    except ImportError:
+        pass
+    suites = [s for s in SUITES if not a.only or any(o.lower() in s.name.lower() for o in a.only)]
+    out = Path(a.out)
+    sections, ok = run_suites(suites, out)
+    readme = ("# Benchmark results\n\nMade by `make bench` (`python -m bench.run`) on "
+              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; every figure is in the suite's JSON "
+              "beside this file.\n\n" + "\n\n".join(sections) + "\n")
+    (out / "README.md").write_text(readme)
+    print(f"bench: wrote {out / 'README.md'}", file=sys.stderr)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""Numerical verification of a learned motion's stability (``learn check MODEL``).
+
+The models are stable by construction; this is the independent check a user runs before putting a
+model on a robot. All tests run on the numpy field in normalised coordinates (z = (x − target)/scale),
+where the stability conditions are scale-free, over a box 10× the data's extent about its centre.
+
+Point-to-point: on ≥ 10⁵ uniform samples plus 2000 samples close to the target (|z| from 1e-6 to 1e-2):
+V > 0, V̇ = ∇V·ż < 0 and ∇V·z > 0 (no spurious critical point of V); ż(target) = 0; speed finite and
+at most ``SPEED_LIMIT``× the fastest demonstrated speed; every start of the lasa-v1 grid ends within
+1 mm of the target after ``CHECK_HORIZON`` (20) mean demo durations.
+
+Periodic: V̇ ≤ 0 on the samples; no equilibrium on the learned cycle (minimum speed along it at
+least 5% of its mean speed); 100 random starts reach the cycle (1% of its size) within 10 periods.
+The largest speed in the box is reported for both kinds; it is judged (``SPEED_LIMIT``) only for
+point-to-point models, whose speed is bounded by construction — a periodic model's pull towards the
+cycle grows with the distance from it, and serving clamps commands anyway.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from learn.fit import learned_cycle, one_mm
+from learn.metrics import box_convergence, cycle_reach, cycle_size
+from learn.motion import LearnedMotion
+from learn.rollout import task_velocity
+
+SPEED_LIMIT = 50.0          # max speed in the box, relative to the fastest demonstrated speed
+CYCLE_MIN_SPEED = 0.05      # min speed on the cycle, relative to its mean speed
+CHECK_HORIZON = 20.0        # grid starts integrated for this many mean demo durations (lasa-v1 uses 5:
+                            # the check asks whether every start gets there, the benchmark how soon)
+
+
+@dataclass
+class CheckRow:
+    name: str
+    value: str
+    limit: str
+    ok: bool
+
+
+@dataclass
+class CheckReport:
+    kind: str
+    samples: int
+    rows: list[CheckRow] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return all(r.ok for r in self.rows)
+
+    def add(self, name: str, value: str, limit: str, ok: bool) -> None:
+        self.rows.append(CheckRow(name, value, limit, bool(ok)))
+
+    def table(self) -> str:
+        w = max(len(r.name) for r in self.rows)
+        wv = max(len(r.value) for r in self.rows)
+        lines = [f"{r.name:<{w}}  {r.value:>{wv}}  {r.limit:<18}  {'ok' if r.ok else 'FAIL'}" for r in self.rows]
+        verdict = "PASS" if self.ok else "FAIL"
+        return "\n".join(lines + [f"{verdict}: {self.kind} model, {self.samples} samples over a box 10x the data extent"])
+
+
+def _data_box(motion: LearnedMotion) -> tuple[np.ndarray, np.ndarray]:
+    """The data's bounding box in task coordinates (from the metadata; else the unit ball's box)."""
+    data = motion.metadata.get("data") or {}
+    k = motion.field.dim
+    if "bbox_lo" in data and "bbox_hi" in data:
+        lo, hi = np.asarray(data["bbox_lo"], float), np.asarray(data["bbox_hi"], float)
+        if lo.shape == (k,) and hi.shape == (k,):
+            return lo, hi
+    return motion.target - motion.scale, motion.target + motion.scale
+
+
+def _samples(motion: LearnedMotion, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniform samples (normalised) over the data box scaled 10× about its centre."""
+    lo, hi = _data_box(motion)
+    lo, hi = (lo - motion.target) / motion.scale, (hi - motion.target) / motion.scale
+    mid, half = 0.5 * (lo + hi), 0.5 * np.maximum(hi - lo, 1e-3)
+    return mid + 10.0 * half * (2.0 * rng.random((n, len(lo))) - 1.0)
+
+
+def _near_target(k: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    u = rng.normal(size=(n, k))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return u * 10.0 ** rng.uniform(-6, -2, size=(n, 1))
+
+
+def _chunks(z: np.ndarray, size: int = 20000):
+    for i in range(0, len(z), size):
+        yield z[i:i + size]
+
+
+def check(motion: LearnedMotion, samples: int = 100_000, seed: int = 0) -> CheckReport:
+    """Verify the stability conditions of ``motion`` numerically (see the module doc)."""
+    rng = np.random.default_rng(seed)
+    field_ = motion.field
+    k = field_.dim
+    z = _samples(motion, samples, rng)
+    if motion.kind == "discrete":
+        z = np.vstack([z, _near_target(k, 2000, rng)])
+    z = z[np.linalg.norm(z, axis=1) > 1e-9]          # the target itself is not a test point
+    report = CheckReport(kind=motion.kind, samples=len(z))
+    vdot_bad = radial_bad = v_bad = 0
+    worst_vdot, worst_radial, max_speed, finite = -math.inf, math.inf, 0.0, True
+    with np.errstate(all="ignore"):
+        for zc in _chunks(z):
+            v = field_.velocity(zc)
+            g = field_.lyapunov_grad(zc)
+            V = field_.lyapunov(zc)
+            finite &= bool(np.isfinite(v).all() and np.isfinite(g).all() and np.isfinite(V).all())
+            speed = np.linalg.norm(v, axis=1)
+            gn = np.linalg.norm(g, axis=1)
+            vdot_rel = np.einsum("ij,ij->i", g, v) / np.maximum(gn * speed, 1e-300)
+            if motion.kind == "discrete":
+                vdot_bad += int(np.sum(~(np.einsum("ij,ij->i", g, v) < 0)))
+                radial = np.einsum("ij,ij->i", g, zc) / np.maximum(gn * np.linalg.norm(zc, axis=1), 1e-300)
+                radial_bad += int(np.sum(~(np.einsum("ij,ij->i", g, zc) > 0)))
+                worst_radial = min(worst_radial, float(np.nanmin(radial)))
+                v_bad += int(np.sum(~(V > 0)))
+            else:
+                # V̇ ≤ 0 up to round-off (V̇ = 0 on the cycle itself)
+                vdot_bad += int(np.sum(~(vdot_rel <= 1e-9)))
+            worst_vdot = max(worst_vdot, float(np.nanmax(vdot_rel)))
+            max_speed = max(max_speed, float(np.nanmax(speed)) * motion.scale)
+    units = motion.metadata.get("units") or "units"
+    n = len(z)
+    if motion.kind == "discrete":
+        report.add("V > 0", f"{n - v_bad}/{n}", "all samples", v_bad == 0)
+        report.add("dV/dt < 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
+        report.add("  worst cos(gradV, xdot)", f"{worst_vdot:.3g}", "< 0", worst_vdot < 0)
+        report.add("gradV . x > 0", f"{n - radial_bad}/{n}", "all samples", radial_bad == 0 and finite)
+        report.add("  worst cos(gradV, x)", f"{worst_radial:.3g}", "> 0", worst_radial > 0)
+        v0 = float(np.linalg.norm(field_.velocity(np.zeros((1, k))))) * motion.scale
+        report.add("|xdot(target)|", f"{v0:.2e} {units}/s", "<= 1e-9 x scale", v0 <= 1e-9 * motion.scale)
+    else:
+        report.add("dV/dt <= 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
+    demo_speed = float((motion.metadata.get("data") or {}).get("speed_max") or 0.0)
+    if motion.kind == "periodic":
+        # the normal pull grows with the distance from the cycle (f4 ∝ (g − δ)∇g); far from the data
+        # the speed is large by design and the serving side clamps it: reported, not judged
+        report.add("max speed (info)", f"{max_speed:.3g} {units}/s", "finite", finite and math.isfinite(max_speed))
+    elif demo_speed > 0:
+        report.add("max speed", f"{max_speed:.3g} {units}/s", f"<= {SPEED_LIMIT:g} x {demo_speed:.3g}",
+                   finite and max_speed <= SPEED_LIMIT * demo_speed)
+    else:
+        report.add("max speed", f"{max_speed:.3g} {units}/s", "finite", finite and math.isfinite(max_speed))
+    if motion.kind == "discrete":
+        _grid_row(motion, report)
+    else:
+        _cycle_rows(motion, report)
+    return report
+
+
+def _grid_row(motion: LearnedMotion, report: CheckReport) -> None:
+    data = motion.metadata.get("data") or {}
+    lo, hi = _data_box(motion)
+    duration = float(data.get("duration_mean") or 5.0)
+    dt = float(data.get("dt_mean") or duration / 1000)
+    tol = one_mm(motion.metadata.get("units"), motion.scale)
+    conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target, tol=tol,
+                           horizon_factor=CHECK_HORIZON, max_steps=500)   # 2000 RK4 steps in all
+    report.add("grid convergence", f"{100 * conv.fraction:.1f}% of {conv.starts}",
+               f"100% within {tol:g} {motion.metadata.get('units') or ''}".rstrip(), conv.fraction == 1.0)
+
+
+def _cycle_rows(motion: LearnedMotion, report: CheckReport) -> None:
+    cycle, period = learned_cycle(motion)
+    f = task_velocity(motion)
+    speed = np.linalg.norm(f(cycle), axis=1)
+    rel = float(speed.min() / max(speed.mean(), 1e-300))
+    report.add("min speed on cycle", f"{100 * rel:.1f}% of mean", f">= {100 * CYCLE_MIN_SPEED:g}%",
+               bool(np.isfinite(speed).all()) and rel >= CYCLE_MIN_SPEED)
+    ok_period = math.isfinite(period) and period > 0
+    report.add("period", f"{period:.3g} s", "finite, > 0", ok_period)
+    if not ok_period:
+        return
+    reached, _ = cycle_reach(f, cycle, cycle, period)
+    report.add("random starts reach cycle", f"{int(reached.sum())}/{len(reached)}",
+               f"all, within 1% of {cycle_size(cycle):.3g}", bool(reached.all()))
+
+
+__all__ = ["check", "CheckReport", "CheckRow", "SPEED_LIMIT"]

@@ -1,0 +1,214 @@
+"""``learn`` — fit, check and benchmark stable motions (a thin layer over the library).
+
+    learn fit SOURCE -o MODEL [--kind discrete|periodic] [--preset fast|paper] [--seed N]
+    learn check MODEL [--samples N]
+    learn bench lasa [--shapes A B ...] [--scale 100] [--out DIR]
+    learn bench periodic [--out DIR]
+
+SOURCE is ``lasa:<Shape>``, ``cycle:<ellipse|bean|square>``, a demo ``.npz`` or a ``collect record``
+``.mcap``. Exit codes: 0 ok, 1 a check failed, 2 bad input (one line on stderr, never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+from learn.data import DemoError
+from learn.modelfile import ModelFileError
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """A user mistake found by the CLI itself (message: one line)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line instead of usage + message
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [DemoError, ModelFileError, UsageError, OSError]
+    try:
+        from collect.mcap_io import RecordingError
+        errors.append(RecordingError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def _fmt(x, spec: str = ".3g") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+
+
+def fit_table(motion, model_path: str) -> str:
+    """The short summary ``learn fit`` prints (lengths shown in mm when the demos are in metres)."""
+    md = motion.metadata
+    u = md.get("units") or "units"
+    to_mm = 1000.0 if u == "m" else 1.0        # metres -> mm for display; the metadata keeps demo units
+    du = "mm" if u == "m" else u
+    fitinfo, m = md.get("fit", {}), md.get("metrics", {})
+
+    def mm(key: str, power: int = 1) -> float | None:
+        return None if m.get(key) is None else m[key] * to_mm ** power
+
+    rows = [("model", f"{model_path} ({motion.kind}, {md['dims']['task']}-D task, {u})"),
+            ("train s", _fmt(fitinfo.get("train_seconds"), ".1f") + f"  ({fitinfo.get('iterations', '?')} iterations)"),
+            ("loss", _fmt(fitinfo.get("loss"), ".3e"))]
+    if motion.kind == "discrete":
+        rows += [("SEA", f"{_fmt(mm('sea', 2))} {du}²"), ("Vrmse", f"{_fmt(mm('vrmse'))} {du}/s"),
+                 ("DTWD", f"{_fmt(mm('dtwd'))} {du}"), ("final error", f"{_fmt(mm('final_error'))} {du}"),
+                 ("convergence", f"{_fmt(100 * m['convergence'] if 'convergence' in m else None, '.1f')}% "
+                                 f"of {m.get('convergence_detail', {}).get('starts', '?')} grid starts")]
+    else:
+        rows += [("cycle distance", f"mean {_fmt(mm('cycle_mean'))} {du} ({_fmt(m.get('cycle_mean_pct'), '.2f')}%), "
+                                    f"max {_fmt(mm('cycle_max'))} {du} ({_fmt(m.get('cycle_max_pct'), '.2f')}%)"),
+                 ("period", f"{_fmt(m.get('period_learned'))} s (demos {_fmt(m.get('period_demo'))} s, "
+                            f"error {_fmt(m.get('period_error_pct'), '.1f')}%)"),
+                 ("convergence", f"{_fmt(100 * m['reach_fraction'] if 'reach_fraction' in m else None, '.0f')}% "
+                                 f"of {m.get('starts', '?')} random starts reach the cycle "
+                                 f"(median {_fmt(m.get('reach_time_median'), '.2f')} s)")]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def subsample(demos, k: int):
+    """Every ``k``-th sample of each demo, end point kept (quick looks and tests)."""
+    from learn.data import Demos
+
+    if k < 1:
+        raise UsageError("--subsample must be >= 1")
+    pick = lambda n: sorted(set(range(0, n, k)) | {n - 1})  # noqa: E731
+    return Demos(x=[x[pick(len(x))] for x in demos.x], t=[t[pick(len(t))] for t in demos.t],
+                 source=demos.source, kind=demos.kind, meta=demos.meta)
+
+
+def cmd_fit(a: argparse.Namespace) -> int:
+    from learn.data import load_demos
+
+    out = Path(a.output)
+    if out.is_dir():
+        raise UsageError(f"{out}: is a directory; -o wants a model file name")
+    if not out.parent.exists():
+        raise UsageError(f"{out.parent}: output directory does not exist")
+    demos = load_demos(a.source)          # bad input fails here, before torch is even imported
+    if a.subsample is not None:
+        demos = subsample(demos, a.subsample)
+    from learn.fit import fit
+    from learn.plots import plot_motion
+    from learn.store import save_model
+    from learn.train import preset
+
+    _threads()
+    settings = preset(a.preset)
+    if a.iterations is not None:
+        if a.iterations < 1:
+            raise UsageError("--iterations must be >= 1")
+        settings = preset(a.preset, iterations=a.iterations)
+    motion = fit(demos, kind=a.kind, settings=settings, seed=a.seed, progress=not a.quiet)
+    save_model(out, motion)
+    png = out.with_name(out.name + ".png")
+    if not a.no_plot:
+        plot_motion(motion, png, demos=demos)
+    print(fit_table(motion, str(out)))
+    print(f"wrote {out}" + ("" if a.no_plot else f" and {png}"))
+    return EXIT_OK
+
+
+def cmd_check(a: argparse.Namespace) -> int:
+    from learn.check import check
+    from learn.store import load_model
+
+    motion = load_model(a.model)
+    if a.samples < 1000:
+        raise UsageError("--samples must be >= 1000")
+    report = check(motion, samples=a.samples)
+    print(report.table())
+    return EXIT_OK if report.ok else EXIT_FAIL
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    from learn import bench
+    from learn.data import lasa_shapes
+
+    if a.suite == "lasa":
+        if a.shapes:
+            known = lasa_shapes()
+            unknown = [s for s in a.shapes if s not in known]
+            if unknown:
+                raise UsageError(f"unknown LASA shape(s): {', '.join(unknown)}")
+        if a.scale <= 0:
+            raise UsageError("--scale must be > 0")
+        _threads()
+        result = bench.run_lasa(shapes=a.shapes or None, out_dir=a.out, scale=a.scale, preset_name=a.preset,
+                                iterations=a.iterations)
+        print(bench.lasa_markdown(result))
+    else:
+        _threads()
+        result = bench.run_periodic(out_dir=a.out, preset_name=a.preset, iterations=a.iterations)
+        print(bench.periodic_markdown(result))
+    return EXIT_OK
+
+
+def _threads() -> None:
+    # the machine is shared: one thread unless the user asked for more
+    n = int(os.environ.get("OMP_NUM_THREADS", "1") or 1)
+    import torch
+    torch.set_num_threads(max(n, 1))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="learn", description="Learn stable motions (neural Lyapunov DS) from demonstrations.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    f = sub.add_parser("fit", help="fit a model to demonstrations")
+    f.add_argument("source", help="lasa:<Shape>, cycle:<name>, demos.npz or run.mcap")
+    f.add_argument("-o", "--output", required=True, help="model file to write (the figure goes to MODEL.png)")
+    f.add_argument("--kind", choices=("discrete", "periodic"), help="default: from the source, else discrete")
+    f.add_argument("--preset", choices=("fast", "paper"), default="fast", help="training settings")
+    f.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
+    f.add_argument("--iterations", type=int, default=None, help=argparse.SUPPRESS)   # tests, quick looks
+    f.add_argument("--subsample", type=int, default=None, help=argparse.SUPPRESS)    # every k-th sample
+    f.add_argument("--no-plot", action="store_true", help="do not write MODEL.png")
+    f.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(run=cmd_fit)
+
+    c = sub.add_parser("check", help="verify a model's stability numerically (exit 1 on a violation)")
+    c.add_argument("model")
+    c.add_argument("--samples", type=int, default=100_000, help="uniform samples over the 10x box")
+    c.set_defaults(run=cmd_check)
+
+    b = sub.add_parser("bench", help="run a benchmark and write bench/results/<suite>.json/.md")
+    b.add_argument("suite", choices=("lasa", "periodic"))
+    b.add_argument("--shapes", nargs="+", metavar="SHAPE", help="LASA shapes (default: all 30)")
+    b.add_argument("--scale", type=float, default=1.0, help="multiply positions before SEA/Vrmse (paper: 100)")
+    b.add_argument("--out", default="bench/results", help="output directory")
+    b.add_argument("--preset", choices=("fast", "paper"), default="fast")
+    b.add_argument("--iterations", type=int, default=None, help=argparse.SUPPRESS)
+    b.set_defaults(run=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    errors = _user_errors()
+    try:
+        args = build_parser().parse_args(argv)
+        return args.run(args)
+    except errors as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
+            msg = f"{e.filename}: {e.strerror or msg}"
+        print(f"learn: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("learn: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

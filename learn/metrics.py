@@ -1,0 +1,361 @@
+"""Accuracy and stability metrics: protocol ``lasa-v1`` (DESIGN §3) and the periodic protocol.
+
+Everything is in the demos' own units (LASA: mm, mm/s; recordings: the task frame's units).
+
+Protocol ``lasa-v1``, per demonstration (positions x_k at times t_k, k = 0..T-1):
+
+* **Reproduction** x̂: RK4 from x_0 with the demo's own steps t_{k+1} - t_k, T samples.
+* **SEA** (swept error area) = Σ_k area of the quadrilateral (x_k, x_{k+1}, x̂_{k+1}, x̂_k) by the
+  shoelace formula. *Self-crossing quads*: when the demo segment x_k→x_{k+1} crosses the
+  reproduction segment x̂_k→x̂_{k+1} (or the two "rungs" x_{k+1}→x̂_{k+1} and x̂_k→x_k cross), the
+  shoelace formula would subtract one lobe of the bow-tie from the other. We split the quad at the
+  crossing point P into its two triangles and add their absolute areas, i.e. the area actually
+  swept. For d > 2 the quad is split along the diagonal x_k–x̂_{k+1} and the two triangle areas are
+  added (exact for planar convex quads).
+* **Vrmse** = sqrt(mean_k ‖v_k − f(x_k)‖²), ``v = np.gradient(x, t, axis=0)``, on the demo states.
+* **DTWD** = DTW(x, x̂) / T: dynamic time warping with Euclidean point cost (steps (1,0), (0,1),
+  (1,1), both ends matched), divided by the demo's *length*, defined as its number of samples T —
+  so DTWD is a mean matched distance in position units (mm for LASA).
+* **Final error** = ‖x̂_{T-1} − x_{T-1}‖, the reproduction's last point against the demo's.
+* Means over demos, then (in the benchmark) over shapes.
+* **Grid convergence**: a 10×10 grid of starts (10 per axis for d ≤ 3, else 1000 seeded uniform
+  samples) over the demos' bounding box enlarged by 20% (each side moved out by 10% of the box's
+  width along that axis), integrated with RK4 for 5× the mean demo duration with the mean demo
+  time step, coarsened to at most 1000 steps; the fraction whose end lies within 1 mm (``tol``) of the target.
+* ``scale`` (``--scale 100``) multiplies positions by that factor before SEA and Vrmse — the
+  convention under which the paper's table appears to be computed (SEA × scale², Vrmse × scale).
+
+Periodic protocol, against a demonstrated cycle C (a reference curve, or the demo samples after
+their transient) and the learned cycle L (the model's closed orbit):
+
+* cycle *size* = the larger side of C's bounding box (as ``learn.cycles.cycle_size``);
+* **cycle distance** mean = ½(mean_{p∈L} d(p, C) + mean_{q∈C} d(q, L)); max = Hausdorff distance;
+  both absolute and as % of size. Curves are resampled densely (spacing ≤ size/4000) so nearest
+  point distances are within 0.03% of size of the true point-to-curve distances;
+* **period error** = |T_learned − T_demo| (and as % of T_demo);
+* **reach**: 100 seeded uniform starts over C's bounding box doubled in width about its centre,
+  RK4 with steps T_learned/200 for 10 learned periods; a start "reaches" when it first comes
+  within 1% of size of L; we report the fraction and the median / max time taken.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from learn.rollout import reproduce_all, rk4, rk4_final
+
+VelocityFn = Callable[[np.ndarray], np.ndarray]
+PROTOCOL = "lasa-v1"
+
+
+# ---------------------------------------------------------------- SEA
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Absolute triangle areas, any dimension (Gram determinant)."""
+    u, v = b - a, c - a
+    uu, vv, uv = (u * u).sum(-1), (v * v).sum(-1), (u * v).sum(-1)
+    return 0.5 * np.sqrt(np.maximum(uu * vv - uv * uv, 0.0))
+
+
+def _crossing(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where segments p0→p1 and q0→q1 cross strictly inside both: (mask, crossing point)."""
+    r, w = p1 - p0, q1 - q0
+    den = _cross(r, w)
+    ok = np.abs(den) > 1e-300
+    safe = np.where(ok, den, 1.0)
+    s = _cross(q0 - p0, w) / safe
+    u = _cross(q0 - p0, r) / safe
+    mask = ok & (s > 0) & (s < 1) & (u > 0) & (u < 1)
+    return mask, p0 + s[:, None] * r
+
+
+def quad_areas(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Areas of the quads (a, b, c, d), each (n, dim); bow-ties split at the crossing (see top)."""
+    a, b, c, d = (np.asarray(v, dtype=np.float64) for v in (a, b, c, d))
+    if a.shape[-1] != 2:
+        return _tri_area(a, b, c) + _tri_area(a, c, d)
+    area = 0.5 * np.abs(_cross(a, b) + _cross(b, c) + _cross(c, d) + _cross(d, a))
+    m1, p = _crossing(a, b, d, c)          # demo segment vs reproduction segment
+    area = np.where(m1, _tri_area(a, p, d) + _tri_area(p, b, c), area)
+    m2, q = _crossing(b, c, a, d)          # rung k+1 vs rung k
+    area = np.where(m2 & ~m1, _tri_area(a, b, q) + _tri_area(q, c, d), area)
+    return area
+
+
+def swept_error_area(x: np.ndarray, xh: np.ndarray) -> float:
+    """SEA between a demo x (T, d) and its reproduction xh (T, d)."""
+    x, xh = np.asarray(x, dtype=np.float64), np.asarray(xh, dtype=np.float64)
+    if x.shape != xh.shape:
+        raise ValueError(f"demo {x.shape} and reproduction {xh.shape} differ in shape")
+    return float(quad_areas(x[:-1], x[1:], xh[1:], xh[:-1]).sum())
+
+
+# ---------------------------------------------------------------- Vrmse, DTW, final error
+def vrmse(velocity: VelocityFn, x: np.ndarray, t: np.ndarray) -> float:
+    """sqrt(mean ‖v_k − f(x_k)‖²) with v = np.gradient(x, t)."""
+    v = np.gradient(np.asarray(x, dtype=np.float64), np.asarray(t, dtype=np.float64), axis=0)
+    err = v - velocity(np.asarray(x, dtype=np.float64))
+    return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
+
+
+def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Classic DTW with Euclidean cost; computed one anti-diagonal at a time (vectorised)."""
+    from scipy.spatial.distance import cdist   # scipy only when measuring: `import learn` stays light
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.ndim == 1:
+        a, b = a[:, None], b[:, None]
+    n, m = len(a), len(b)
+    cost = cdist(a, b)
+    D = np.full((n + 1, m + 1), np.inf)
+    D[0, 0] = 0.0
+    for s in range(2, n + m + 1):
+        i = np.arange(max(1, s - m), min(n, s - 1) + 1)
+        j = s - i
+        D[i, j] = cost[i - 1, j - 1] + np.minimum(np.minimum(D[i - 1, j], D[i - 1, j - 1]), D[i, j - 1])
+    return float(D[n, m])
+
+
+def dtwd(x: np.ndarray, xh: np.ndarray) -> float:
+    """DTW distance divided by the demo's length (its number of samples)."""
+    return dtw_distance(x, xh) / len(x)
+
+
+def final_error(x: np.ndarray, xh: np.ndarray) -> float:
+    return float(np.linalg.norm(np.asarray(xh)[-1] - np.asarray(x)[-1]))
+
+
+# ---------------------------------------------------------------- grid convergence
+def bbox(xs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    allx = np.concatenate([np.asarray(x, dtype=np.float64) for x in xs])
+    return allx.min(axis=0), allx.max(axis=0)
+
+
+def grid_starts(lo: np.ndarray, hi: np.ndarray, n: int = 10, enlarge: float = 0.2,
+                seed: int = 0) -> np.ndarray:
+    """Starts over the box [lo, hi] enlarged by ``enlarge`` of its width (half on each side)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    pad = 0.5 * enlarge * (hi - lo)
+    lo, hi = lo - pad, hi + pad
+    d = lo.shape[0]
+    if d <= 3:
+        axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    rng = np.random.default_rng(seed)
+    return lo + rng.random((n ** 3, d)) * (hi - lo)
+
+
+@dataclass
+class Convergence:
+    fraction: float
+    starts: int
+    horizon_s: float
+    dt_s: float
+    max_final_distance: float
+
+
+def grid_convergence(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[np.ndarray],
+                     target: np.ndarray, tol: float = 1.0, n: int = 10) -> Convergence:
+    """Fraction of grid starts ending within ``tol`` of ``target`` (protocol lasa-v1)."""
+    lo, hi = bbox(xs)
+    duration = float(np.mean([t[-1] - t[0] for t in ts]))
+    dt = float(np.mean([np.mean(np.diff(t)) for t in ts]))
+    return box_convergence(velocity, lo, hi, duration, dt, target, tol=tol, n=n)
+
+
+def box_convergence(velocity: VelocityFn, lo: np.ndarray, hi: np.ndarray, duration: float, dt: float,
+                    target: np.ndarray, tol: float = 1.0, n: int = 10, max_steps: int = 1000,
+                    horizon_factor: float = 5.0) -> Convergence:
+    """Grid starts over [lo, hi] enlarged 20%, RK4 for ``horizon_factor`` (lasa-v1: 5) × ``duration``;
+    fraction within ``tol``.
+
+    The step is the mean demo step ``dt``, coarsened if needed to at most ``max_steps`` steps
+    (a 5x-duration horizon is then integrated in 1000 steps — ~5 demo steps each on LASA).
+    """
+    starts = grid_starts(lo, hi, n=n)
+    horizon = horizon_factor * float(duration)
+    steps = min(int(math.ceil(horizon / dt)), int(max_steps * horizon_factor / 5.0))
+    with np.errstate(all="ignore"):
+        end = rk4_final(velocity, starts, horizon / steps, steps)
+        dist = np.linalg.norm(end - np.asarray(target, dtype=np.float64), axis=1)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    return Convergence(fraction=float(np.mean(dist <= tol)), starts=len(starts), horizon_s=horizon,
+                       dt_s=horizon / steps, max_final_distance=float(dist.max()))
+
+
+# ---------------------------------------------------------------- lasa-v1 on a set of demos
+@dataclass
+class DiscreteMetrics:
+    protocol: str
+    scale: float
+    sea: float                 # mean over demos (units² × scale²)
+    vrmse: float               # mean over demos (units/s × scale)
+    dtwd: float                # mean over demos (units)
+    final_error: float         # mean over demos (units)
+    convergence: float         # fraction of grid starts within tol of the target
+    per_demo: dict[str, list[float]] = field(default_factory=dict)
+    convergence_detail: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def reproductions(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[np.ndarray]) -> list[np.ndarray]:
+    with np.errstate(all="ignore"):
+        return reproduce_all(velocity, list(ts), [x[0] for x in xs])
+
+
+def discrete_metrics(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[np.ndarray],
+                     target: np.ndarray, scale: float = 1.0, tol: float = 1.0,
+                     repro: Sequence[np.ndarray] | None = None, convergence: bool = True) -> DiscreteMetrics:
+    """Protocol lasa-v1 for one motion: reproductions, SEA, Vrmse, DTWD, final error, convergence.
+
+    ``tol`` is 1 mm in the demos' units (1.0 for LASA mm, 0.001 for metres).
+    """
+    repro = list(repro) if repro is not None else reproductions(velocity, xs, ts)
+    per: dict[str, list[float]] = {"sea": [], "vrmse": [], "dtwd": [], "final_error": []}
+    for x, t, xh in zip(xs, ts, repro):
+        x = np.asarray(x, dtype=np.float64)
+        if not np.isfinite(xh).all():
+            for k in per:
+                per[k].append(math.inf)
+            continue
+        per["sea"].append(swept_error_area(scale * x, scale * xh))
+        per["vrmse"].append(vrmse(lambda p: scale * velocity(p / scale), scale * x, t))
+        per["dtwd"].append(dtwd(x, xh))
+        per["final_error"].append(final_error(x, xh))
+    conv = grid_convergence(velocity, xs, ts, target, tol=tol) if convergence else None
+    return DiscreteMetrics(protocol=PROTOCOL, scale=float(scale),
+                           sea=float(np.mean(per["sea"])), vrmse=float(np.mean(per["vrmse"])),
+                           dtwd=float(np.mean(per["dtwd"])), final_error=float(np.mean(per["final_error"])),
+                           convergence=conv.fraction if conv else math.nan, per_demo=per,
+                           convergence_detail=asdict(conv) if conv else {})
+
+
+# ---------------------------------------------------------------- periodic
+def cycle_size(cycle: np.ndarray) -> float:
+    """Size of a cycle: the larger side of its bounding box."""
+    c = np.asarray(cycle, dtype=np.float64)
+    return float((c.max(axis=0) - c.min(axis=0)).max())
+
+
+def resample_closed(curve: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along the closed polyline ``curve`` no further than ``spacing`` apart."""
+    c = np.asarray(curve, dtype=np.float64)
+    closed = np.vstack([c, c[:1]])
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return c[:1].copy()
+    n = max(int(math.ceil(s[-1] / spacing)), len(c))
+    q = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.stack([np.interp(q, s, closed[:, i]) for i in range(c.shape[1])], axis=1)
+
+
+def curve_distances(points: np.ndarray, curve_dense: np.ndarray) -> np.ndarray:
+    """Distance of each point to the nearest sample of a densely sampled curve."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(curve_dense).query(np.asarray(points, dtype=np.float64))[0]
+
+
+def cycle_distance(learned: np.ndarray, reference: np.ndarray, reference_closed: bool = True) -> tuple[float, float]:
+    """(mean, max) symmetric distance between two cycles (see the module doc)."""
+    size = cycle_size(reference)
+    spacing = max(size, 1e-12) / 4000.0
+    L = resample_closed(learned, spacing)
+    C = resample_closed(reference, spacing) if reference_closed else np.asarray(reference, dtype=np.float64)
+    dLC, dCL = curve_distances(L, C), curve_distances(C, L)
+    return 0.5 * (float(dLC.mean()) + float(dCL.mean())), float(max(dLC.max(), dCL.max()))
+
+
+def demo_cycle(xs: Sequence[np.ndarray], skip: float = 0.4) -> np.ndarray:
+    """The demonstrated cycle as a point cloud: each demo with its first ``skip`` (transient) dropped."""
+    return np.concatenate([np.asarray(x)[int(skip * len(x)):] for x in xs])
+
+
+def demo_period(xs: Sequence[np.ndarray], ts: Sequence[np.ndarray], centre: np.ndarray,
+                skip: float = 0.4) -> float:
+    """Period from the mean angular rate about ``centre`` (first two axes) after the transient."""
+    swept, time = 0.0, 0.0
+    for x, t in zip(xs, ts):
+        k = int(skip * len(x))
+        r = np.asarray(x)[k:, :2] - np.asarray(centre)[:2]
+        ang = np.unwrap(np.arctan2(r[:, 1], r[:, 0]))
+        swept += ang[-1] - ang[0]
+        time += t[-1] - t[k]
+    return float(2 * math.pi * time / abs(swept)) if swept != 0 else math.nan
+
+
+@dataclass
+class PeriodicMetrics:
+    size: float
+    cycle_mean: float
+    cycle_max: float
+    cycle_mean_pct: float
+    cycle_max_pct: float
+    period_demo: float
+    period_learned: float
+    period_error: float
+    period_error_pct: float
+    reach_fraction: float
+    reach_time_median: float
+    reach_time_max: float
+    starts: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def cycle_reach(velocity: VelocityFn, learned: np.ndarray, reference: np.ndarray, period: float,
+                n_starts: int = 100, tol_frac: float = 0.01, periods: float = 10.0,
+                steps_per_period: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Random starts → (reached mask, first time within tol_frac·size of the learned cycle)."""
+    size = cycle_size(reference)
+    lo, hi = np.asarray(reference).min(axis=0), np.asarray(reference).max(axis=0)
+    mid, half = 0.5 * (lo + hi), (hi - lo)        # box doubled in width about the centre
+    rng = np.random.default_rng(seed)
+    starts = mid + (rng.random((n_starts, lo.shape[0])) - 0.5) * 2.0 * half
+    dt = period / steps_per_period
+    steps = int(periods * steps_per_period)
+    with np.errstate(all="ignore"):
+        traj = rk4(velocity, starts, np.full(steps, dt))
+    dense = resample_closed(learned, size / 4000.0)
+    flat = traj.reshape(-1, traj.shape[-1])
+    finite = np.isfinite(flat).all(axis=1)
+    dist = np.full(len(flat), np.inf)
+    dist[finite] = curve_distances(flat[finite], dense)
+    within = dist.reshape(traj.shape[0], traj.shape[1]) <= tol_frac * size
+    reached = within.any(axis=0)
+    first = np.where(reached, within.argmax(axis=0) * dt, np.inf)
+    return reached, first
+
+
+def periodic_metrics(velocity: VelocityFn, learned_cycle: np.ndarray, learned_period: float,
+                     reference: np.ndarray, reference_period: float,
+                     reference_closed: bool = True, n_starts: int = 100) -> PeriodicMetrics:
+    size = cycle_size(reference)
+    mean_d, max_d = cycle_distance(learned_cycle, reference, reference_closed)
+    reached, first = cycle_reach(velocity, learned_cycle, reference, learned_period, n_starts=n_starts)
+    times = first[reached]
+    return PeriodicMetrics(
+        size=size, cycle_mean=mean_d, cycle_max=max_d,
+        cycle_mean_pct=100 * mean_d / size, cycle_max_pct=100 * max_d / size,
+        period_demo=float(reference_period), period_learned=float(learned_period),
+        period_error=abs(learned_period - reference_period),
+        period_error_pct=100 * abs(learned_period - reference_period) / reference_period,
+        reach_fraction=float(reached.mean()),
+        reach_time_median=float(np.median(times)) if len(times) else math.inf,
+        reach_time_max=float(times.max()) if len(times) else math.inf, starts=n_starts)
+
+
+__all__ = ["PROTOCOL", "quad_areas", "swept_error_area", "vrmse", "dtw_distance", "dtwd", "final_error",
+           "bbox", "grid_starts", "grid_convergence", "box_convergence", "Convergence", "DiscreteMetrics", "reproductions",
+           "discrete_metrics", "cycle_size", "resample_closed", "cycle_distance", "demo_cycle",
+           "demo_period", "cycle_reach", "PeriodicMetrics", "periodic_metrics"]

@@ -1,0 +1,107 @@
+"""The paper's figure for a learned motion (``MODEL.png``).
+
+Streamlines of the learned field on a dark background coloured by speed, the demonstrations as white
+dotted lines, the reproductions from the demos' starts as solid red lines, the target marked
+(periodic: the learned limit cycle in yellow instead of a target). Drawn in the task frame — for a
+recording that is the workspace plane the task declares (e.g. the table), in its units. For a task
+dimension above 2 the figure is the plane of the first two task axes (the field is sliced through
+the target). No pyplot: a Figure with the Agg canvas, so nothing global is touched.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from learn.data import Demos
+from learn.motion import LearnedMotion
+from learn.rollout import reproduce_all, task_velocity
+
+GRID = 80
+
+
+def _view_box(motion: LearnedMotion, demos: Demos | None) -> tuple[np.ndarray, np.ndarray]:
+    if demos is not None:
+        allx = np.concatenate(demos.x)
+        lo, hi = allx.min(axis=0), allx.max(axis=0)
+    else:
+        data = motion.metadata.get("data") or {}
+        lo = np.asarray(data.get("bbox_lo", motion.target - motion.scale), float)
+        hi = np.asarray(data.get("bbox_hi", motion.target + motion.scale), float)
+    lo, hi = lo[:2], hi[:2]
+    side = max(float((hi - lo).max()), 1e-9)
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * np.maximum(hi - lo, 0.35 * side) * 1.25
+    return mid - half, mid + half
+
+
+def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = None,
+                title: str | None = None, reproductions: Sequence[np.ndarray] | None = None) -> Path:
+    """Draw ``motion`` (and ``demos`` if given) to ``path`` (PNG). Returns the path."""
+    f = task_velocity(motion)
+    k = motion.field.dim
+    lo, hi = _view_box(motion, demos)
+    gx, gy = np.linspace(lo[0], hi[0], GRID), np.linspace(lo[1], hi[1], GRID)
+    X, Y = np.meshgrid(gx, gy)
+    P = np.tile(np.asarray(motion.target, dtype=np.float64), (X.size, 1))
+    P[:, 0], P[:, 1] = X.ravel(), Y.ravel()
+    with np.errstate(all="ignore"):
+        V = f(P)
+    U, W = V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape)
+    speed = np.hypot(U, W)
+
+    fig = Figure(figsize=(6.0, 5.2), dpi=110, facecolor="black")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1, facecolor="black")
+    ax.streamplot(gx, gy, U, W, color=np.log1p(speed / max(float(np.nanmax(speed)), 1e-300) * 20), cmap="cividis",
+                  density=1.4, linewidth=0.7, arrowsize=0.7)
+    if demos is not None:
+        for i, x in enumerate(demos.x):
+            ax.plot(x[:, 0], x[:, 1], ":", color="white", lw=1.6, label="demonstrations" if i == 0 else None)
+        if reproductions is None:
+            if motion.kind == "discrete":
+                ts = demos.t
+            else:  # periodic: twice each demo's duration, to show it settling on the cycle
+                ts = [np.linspace(t[0], t[0] + 2 * (t[-1] - t[0]), 2 * len(t)) for t in demos.t]
+            with np.errstate(all="ignore"):
+                reproductions = reproduce_all(f, ts, [x[0] for x in demos.x])
+    for i, xh in enumerate(reproductions or []):
+        ax.plot(xh[:, 0], xh[:, 1], "-", color="red", lw=1.4, label="reproductions" if i == 0 else None)
+    if motion.kind == "discrete":
+        ax.plot([motion.target[0]], [motion.target[1]], "o", color="white", ms=6, mec="black", label="target")
+    else:
+        from learn.fit import learned_cycle
+        cycle, _ = learned_cycle(motion)
+        c = np.vstack([cycle, cycle[:1]])
+        ax.plot(c[:, 0], c[:, 1], "-", color="yellow", lw=2.0, label="learned cycle")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    units = motion.metadata.get("units") or ""
+    frame = " (task frame)" if motion.frame is not None else ""
+    slice_note = f", slice through the target of a {k}-D field" if k > 2 else ""
+    ax.set_xlabel(f"x1 [{units}]{frame}", color="white")
+    ax.set_ylabel(f"x2 [{units}]", color="white")
+    ax.tick_params(colors="white")
+    for s in ax.spines.values():
+        s.set_color("gray")
+    name = title or str(motion.metadata.get("task") or motion.metadata.get("source") or "")
+    plane = (demos.meta.get("plane") if demos is not None else None) or \
+        (motion.metadata.get("demos_meta") or {}).get("plane")
+    if plane:
+        name += f" [{plane}]"
+    ax.set_title(f"{name} — {motion.kind}{slice_note}", color="white", fontsize=10)
+    leg = ax.legend(loc="best", fontsize=7, facecolor="black", edgecolor="gray")
+    for t in leg.get_texts():
+        t.set_color("white")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, facecolor="black")
+    return path
+
+
+__all__ = ["plot_motion"]

@@ -1,0 +1,90 @@
+"""The `learn` command end to end (subprocesses): fit + check on a real shape, and one-line errors."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from learn import modelfile
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+
+
+def learn(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "learn.cli", *args], capture_output=True, text=True,
+                          env=ENV, cwd=cwd, timeout=300)
+
+
+def assert_one_line_error(r: subprocess.CompletedProcess, *words: str) -> str:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert "Traceback" not in r.stderr
+    assert len(err.splitlines()) == 1, r.stderr
+    for w in words:
+        assert w in err, (w, err)
+    return err
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "line.lfd"
+    r = learn("fit", "lasa:Line", "-o", str(out), "--iterations", "8", "--seed", "2", "-q",
+              "--subsample", "4")
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_fit_prints_the_table_and_writes_model_and_figure(fitted):
+    out, r = fitted
+    for word in ("train s", "loss", "SEA", "Vrmse", "DTWD", "convergence"):
+        assert word in r.stdout, word
+    assert out.exists() and Path(str(out) + ".png").stat().st_size > 10_000
+    meta, _ = modelfile.load(out)
+    assert meta["training"]["seed"] == 2 and meta["source"] == "lasa:Line"
+
+
+def test_check_passes_on_the_fitted_model(fitted):
+    out, _ = fitted
+    r = learn("check", str(out), "--samples", "20000")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "PASS" in r.stdout and "dV/dt < 0" in r.stdout
+
+
+def _npz(path: Path, **arrays) -> str:
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def test_bad_inputs_give_one_line_errors(tmp_path):
+    t = np.arange(3.0)
+    cases = [
+        (_npz(tmp_path / "nan.npz", x_0=np.array([[0, 0], [np.nan, 1], [2, 2]]), t_0=t), ("NaN", "nan.npz")),
+        (_npz(tmp_path / "empty.npz", x_0=np.zeros((0, 2)), t_0=np.zeros(0)), ("empty", "empty.npz")),
+        (_npz(tmp_path / "one.npz", x_0=np.zeros((1, 2)), t_0=np.zeros(1)), ("single sample",)),
+        (_npz(tmp_path / "dims.npz", x_0=np.zeros((3, 2)), t_0=t, x_1=np.zeros((3, 3)), t_1=t), ("dimension 3",)),
+        ("lasa:Angel", ("unknown LASA shape", "Angle")),
+    ]
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(os.urandom(300))
+    cases.append((str(garbage), ("not a readable .npz", "garbage.npz")))
+    fake_mcap = tmp_path / "run.mcap"
+    fake_mcap.write_bytes(b"definitely not mcap")
+    cases.append((str(fake_mcap), ("run.mcap",)))        # the collect reader's error, one line too
+    for source, words in cases:
+        assert_one_line_error(learn("fit", source, "-o", str(tmp_path / "m.lfd")), *words)
+    assert not (tmp_path / "m.lfd").exists()
+
+
+def test_bad_model_files_and_usage_give_one_line_errors(tmp_path, fitted):
+    out, _ = fitted
+    cut = tmp_path / "cut.lfd"
+    cut.write_bytes(out.read_bytes()[:500])
+    assert_one_line_error(learn("check", str(cut)), "cut.lfd")
+    assert_one_line_error(learn("check", str(tmp_path / "none.lfd")), "none.lfd", "cannot read")
+    assert_one_line_error(learn("fit", "lasa:Line"), "-o")                       # missing option
+    assert_one_line_error(learn("fit", "lasa:Line", "-o", str(tmp_path / "no" / "m.lfd")), "does not exist")
+    assert_one_line_error(learn("bench", "lasa", "--shapes", "Nope"), "unknown LASA shape")
+    assert_one_line_error(learn("frobnicate"), "invalid choice")

@@ -1,0 +1,122 @@
+"""Model files: round trip of real (briefly trained) models, and every broken file refused in one line."""
+
+import numpy as np
+import pytest
+
+from learn import modelfile
+from learn.data import Demos, load_lasa
+from learn.fit import fit
+from learn.modelfile import ModelFileError
+from learn.store import load_model, save_model
+from learn.train import preset
+
+
+def _sub(d: Demos, step: int = 10) -> Demos:
+    idx = lambda n: np.r_[0:n:step, n - 1]  # noqa: E731  (keep the end point)
+    return Demos(x=[x[idx(len(x))] for x in d.x], t=[t[idx(len(t))] for t in d.t], source=d.source,
+                 kind=d.kind, meta=d.meta)
+
+
+@pytest.fixture(scope="module")
+def discrete_model():
+    return fit(_sub(load_lasa("Angle")), settings=preset("fast", iterations=5), progress=False, evaluate=False)
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory, discrete_model):
+    path = tmp_path_factory.mktemp("m") / "angle.lfd"
+    save_model(path, discrete_model)
+    return path
+
+
+def test_round_trip_is_exact(discrete_model, model_file):
+    back = load_model(model_file)
+    x = np.random.default_rng(0).normal(scale=30.0, size=(50, 2))
+    np.testing.assert_array_equal(back.velocity(x), discrete_model.velocity(x))
+    np.testing.assert_array_equal(back.lyapunov(x), discrete_model.lyapunov(x))
+    assert back.kind == "discrete" and back.dim == 2
+    np.testing.assert_array_equal(back.target, discrete_model.target)
+    assert back.scale == discrete_model.scale
+    md = back.metadata
+    for key in ("kind", "dims", "target", "scale", "architecture", "training", "fit", "software", "source",
+                "created", "data"):
+        assert key in md, key
+    assert md["training"]["iterations"] == 5 and md["source"] == "lasa:Angle"
+
+
+def test_periodic_round_trip(tmp_path):
+    from learn.cycles import make_cycle_demos
+    m = fit(make_cycle_demos("ellipse", n_demos=2), settings=preset("fast", iterations=3), progress=False,
+            evaluate=False)
+    save_model(tmp_path / "e.lfd", m)
+    back = load_model(tmp_path / "e.lfd")
+    x = np.random.default_rng(1).normal(loc=[0.45, 0.05], scale=0.1, size=(20, 2))
+    np.testing.assert_allclose(back.velocity(x), m.velocity(x), rtol=1e-12, atol=1e-15)
+    assert back.kind == "periodic"
+
+
+def test_world_frame_survives_the_round_trip(tmp_path):
+    d = _sub(load_lasa("Angle"), 50)
+    d.x = [x / 1000.0 for x in d.x]
+    d.meta = {"units": "m", "frame": {"origin": [0.5, 0.0, 0.1], "axes": [[1, 0, 0], [0, 1, 0]]}}
+    m = fit(d, settings=preset("fast", iterations=2), progress=False, evaluate=False)
+    save_model(tmp_path / "w.lfd", m)
+    back = load_model(tmp_path / "w.lfd")
+    assert back.dim == 3
+    p = np.array([[0.45, 0.02, 0.12]])
+    np.testing.assert_array_equal(back.velocity(p), m.velocity(p))
+
+
+def _one_line(e) -> str:
+    assert "\n" not in str(e.value)
+    return str(e.value)
+
+
+def test_tampered_byte_is_refused(model_file, tmp_path):
+    raw = bytearray(model_file.read_bytes())
+    raw[-10] ^= 0xFF
+    bad = tmp_path / "tampered.lfd"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(ModelFileError) as e:
+        load_model(bad)
+    assert str(bad) in _one_line(e) and "checksum" in str(e.value)
+
+
+def test_truncated_and_foreign_files_are_refused(model_file, tmp_path):
+    cut = tmp_path / "cut.lfd"
+    cut.write_bytes(model_file.read_bytes()[:-100])
+    with pytest.raises(ModelFileError, match="cut.lfd"):
+        load_model(cut)
+    foreign = tmp_path / "foreign.lfd"
+    foreign.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(100))
+    with pytest.raises(ModelFileError, match="not a model file"):
+        load_model(foreign)
+    with pytest.raises(ModelFileError, match="cannot read"):
+        load_model(tmp_path / "missing.lfd")
+
+
+def _rewrite(src, dst, edit_meta=None, edit_arrays=None):
+    meta, arrays = modelfile.load(src)
+    if edit_meta:
+        edit_meta(meta)
+    if edit_arrays:
+        edit_arrays(arrays)
+    modelfile.save(dst, meta, arrays)
+    return dst
+
+
+@pytest.mark.parametrize("edit_meta, edit_arrays, words", [
+    (lambda m: m.update(format="something-else"), None, "not a motion model"),
+    (lambda m: m.update(schema=99), None, "schema 99"),
+    (lambda m: m.update(kind="spline"), None, "unknown model kind 'spline'"),
+    (lambda m: m.pop("architecture"), None, "missing 'architecture'"),
+    (lambda m: m.update(target=[0.0, 0.0, 0.0]), None, "target has shape"),
+    (None, lambda a: a.pop("f.W0"), "missing array"),
+    (None, lambda a: a.update({"f.W1": np.zeros((3, 3))}), "shape"),
+])
+def test_inconsistent_model_files_are_refused(model_file, tmp_path, edit_meta, edit_arrays, words):
+    bad = _rewrite(model_file, tmp_path / "bad.lfd", edit_meta, edit_arrays)
+    with pytest.raises(ModelFileError) as e:
+        load_model(bad)
+    msg = _one_line(e)
+    assert words in msg and "bad.lfd" in msg
