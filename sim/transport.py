@@ -4,6 +4,13 @@ Every node (``sim run``, ``serve start``, ``serve router``, ``collect record --f
 session through :func:`open_session`, so the defaults live in one place. zenoh's own default listens
 on all interfaces (``tcp/[::]:0``) and scouts by multicast; we never do either unless the user asks,
 with ``--listen``/``--connect`` endpoints or a ``--config FILE`` (TLS and access control pass through).
+
+Finding each other without multicast: a peer or client with no ``--connect`` (and no config file)
+connects to a router on this host, ``tcp/127.0.0.1:7447`` (``serve router``). A peer opens even when
+that router is not up yet and keeps retrying in the background; once connected, peers learn about
+each other from the router (gossip) and open direct loopback links, so the router is not on the data
+path. Two nodes can also meet without a router: ``--listen tcp/127.0.0.1:PORT`` on one and
+``--connect tcp/127.0.0.1:PORT`` on the other.
 """
 
 from __future__ import annotations
@@ -52,9 +59,16 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", _json_list([f"tcp/{LOOPBACK}:{port}"]))
     if opts.connect:
         conf.insert_json5("connect/endpoints", _json_list(opts.connect))
+    elif opts.config_file is None and opts.mode != "router":
+        conf.insert_json5("connect/endpoints", _json_list([default_router_endpoint()]))
     if opts.config_file is None or conf.get_json("scouting/multicast/enabled") is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
+
+
+def default_router_endpoint() -> str:
+    """Where peers and clients look for a router when not told: ``serve router`` on this host."""
+    return f"tcp/{LOOPBACK}:{DEFAULT_ROUTER_PORT}"
 
 
 def open_session(opts: ZenohOptions | None = None) -> zenoh.Session:
@@ -96,3 +110,50 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
 
 def _json_list(items: list[str]) -> str:
     return "[" + ",".join(f'"{i}"' for i in items) + "]"
+
+
+def listening_addresses(pid: int | str = "self") -> list[tuple[str, int]]:
+    """(address, port) of every TCP socket process ``pid`` listens on (Linux ``/proc``).
+
+    How the tests (and a worried user) check that nothing listens beyond loopback.
+    """
+    import os
+
+    inodes = set()
+    fd_dir = f"/proc/{pid}/fd"
+    for fd in os.listdir(fd_dir):
+        try:
+            target = os.readlink(os.path.join(fd_dir, fd))
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table, v6 in (("/proc/net/tcp", False), ("/proc/net/tcp6", True)):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[3] != "0A" or f[9] not in inodes:     # 0A = LISTEN
+                continue
+            addr_hex, port_hex = f[1].split(":")
+            out.append((_proc_address(addr_hex, v6), int(port_hex, 16)))
+    return out
+
+
+def _proc_address(h: str, v6: bool) -> str:
+    raw = bytes.fromhex(h)
+    # /proc stores each 32-bit word in host (little-endian) order
+    raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+    return socket.inet_ntop(socket.AF_INET6 if v6 else socket.AF_INET, raw)
+
+
+def is_loopback(address: str) -> bool:
+    import ipaddress
+
+    ip = ipaddress.ip_address(address)
+    if ip.version == 6 and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback

@@ -1,0 +1,301 @@
+"""Recording from zenoh: live traffic (``collect record --from-zenoh``) and teleoperation (``--task teleop``).
+
+Both write the same MCAP layout as kinesthetic recordings (:class:`collect.mcap_io.RecordingWriter`,
+schemas from :mod:`sim.messages`), so a served run opens in Foxglove and ``learn fit`` can learn from it:
+
+    <robot>/state            -> /<robot>/state (lfd.RobotState) + derived /<robot>/joint_states,
+                                /<robot>/ee_pose, /<robot>/ee_twist (Foxglove's panels)
+    <robot>/cmd/ee_velocity  -> /<robot>/cmd/ee_velocity (lfd.VelocityCommand)
+    <robot>/wrench/external  -> /<robot>/wrench/external (lfd.WrenchStamped)
+    <robot>/episode          -> /episodes (lfd.EpisodeEvent) and the episode metadata records
+
+Messages are stamped with their own time (the robot's simulation time). zenoh callbacks only queue
+samples; the file is written from the calling thread. Anything else on the key expression (other
+keys, malformed or foreign payloads) is counted and skipped, never written.
+
+Episodes are explicit. ``record_from_zenoh`` opens one episode at the first state and closes it when
+the recording stops, unless ``<robot>/episode`` events arrive, which then delimit them.
+``record_teleop`` runs the robot itself (the ``sim run`` node, real time) and records only between
+``start`` and ``end``/``abort`` events that an outside tool publishes on ``<robot>/episode``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
+from sim.messages import (DEFAULT_ROBOT, EPISODES_TOPIC, EpisodeEvent, Keys, MessageError, RobotState,
+                          TwistInFrame, VelocityCommand, WrenchStamped, ee_pose_from_state,
+                          joint_states_from_state, topic)
+from sim.transport import ZenohOptions, open_session
+
+log = logging.getLogger("collect.live")
+IDENTITY_AXES = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+NOMINAL_RATE = 1000.0        # Hz: `sim run` publishes a state every control tick
+
+
+@dataclass
+class LiveSummary:
+    path: Path
+    source: str                     # "zenoh" | "teleop"
+    keyexpr: str
+    wall_time_s: float
+    messages: int
+    states: int
+    episodes_complete: int
+    episodes_aborted: int
+    skipped: dict[str, int] = field(default_factory=dict)
+    interrupted: bool = False
+
+    def describe(self) -> str:
+        skipped = ", ".join(f"{v} {k}" for k, v in self.skipped.items() if v)
+        return (f"{self.path}: {self.source} recording of {self.keyexpr}: {self.states} states, {self.messages} "
+                f"messages, {self.episodes_complete} complete episode(s)"
+                + (f", {self.episodes_aborted} aborted" if self.episodes_aborted else "")
+                + f" in {self.wall_time_s:.1f} s" + (f"; skipped {skipped}" if skipped else "")
+                + ("\ninterrupted: the file is valid" if self.interrupted else ""))
+
+
+def robot_of(keyexpr: str) -> str:
+    """The robot prefix a key expression is about (``panda/**`` -> ``panda``)."""
+    head = keyexpr.strip("/").split("/", 1)[0]
+    return head if head and "*" not in head and "$" not in head else DEFAULT_ROBOT
+
+
+def _run_metadata(info: dict | None, source: str, robot: str, first: RobotState | None,
+                  extra: dict) -> RunMetadata:
+    """Task, kind and frame from the policy's ``info`` (what the served model was learned in), else
+    a 3-D world frame with the first position seen as a nominal target."""
+    model = (info or {}).get("model") or {}
+    meta = model.get("metadata") or {}
+    frame = meta.get("frame")
+    kind = model.get("kind") if model.get("kind") in ("discrete", "periodic") else "discrete"
+    if frame:
+        origin, axes = frame["origin"], frame["axes"]
+        target = list(meta.get("target") or [0.0] * len(axes))
+        plane = "task frame of the served model"
+    else:
+        origin, axes = [0.0, 0.0, 0.0], IDENTITY_AXES
+        tw = model.get("target_world")
+        target = list(tw) if tw else (list(first.ee_position) if first is not None else [0.0, 0.0, 0.0])
+        plane = "world (x, y, z)"
+    return RunMetadata(task=str(meta.get("task") or extra.get("task") or f"live:{robot}"), kind=kind,
+                       frame_origin=[float(v) for v in origin], frame_axes=[[float(v) for v in r] for r in axes],
+                       plane=plane, target=[float(v) for v in target], rate=NOMINAL_RATE, seed=0,
+                       source=source, robot=robot,
+                       extra={**extra, "policy": info and {k: info.get(k) for k in ("source", "model", "limits")}})
+
+
+class _Sink:
+    """Decodes queued samples of one robot's keys and writes them; owns the episode bookkeeping."""
+
+    def __init__(self, writer: RecordingWriter, keys: Keys, auto_episode: bool):
+        self.w, self.keys, self.auto_episode = writer, keys, auto_episode
+        self.t_state, self.t_joints = topic(keys.state), topic(keys.joint_states)
+        self.t_pose, self.t_twist = topic(keys.ee_pose), topic(keys.ee_twist)
+        self.t_cmd, self.t_wrench = topic(keys.cmd_ee_velocity), topic(keys.wrench_external)
+        self.states = 0
+        self.complete = self.aborted = 0
+        self.skipped = {"other keys": 0, "malformed": 0}
+        self.last_t = 0.0
+        self._next_index = 0
+
+    def state(self, s: RobotState) -> None:
+        if self.auto_episode and self.w.open_episode is None and self.complete + self.aborted == 0:
+            self.w.start_episode(self._next_index, s.t, note="live zenoh recording")
+            self._next_index += 1
+        t = s.t
+        self.w.write(self.t_state, RobotState.SCHEMA_NAME, s, t)
+        self.w.write(self.t_joints, "foxglove.JointStates", joint_states_from_state(s), t)
+        self.w.write(self.t_pose, "foxglove.PoseInFrame", ee_pose_from_state(s), t)
+        self.w.write(self.t_twist, TwistInFrame.SCHEMA_NAME,
+                     TwistInFrame(t=t, linear=s.ee_linear_velocity, angular=s.ee_angular_velocity), t)
+        self.states += 1
+        self.last_t = max(self.last_t, t)
+
+    def episode(self, ev: EpisodeEvent, t: float) -> None:
+        """``t``: the robot's time now (the event's own stamp comes from another clock)."""
+        self.auto_episode = False           # the tool delimits episodes from now on
+        if ev.event == "start":
+            if self.w.open_episode is not None:
+                self.w.end_episode(t, aborted=True, note="a new start arrived before the end")
+                self.aborted += 1
+            self.w.start_episode(self._next_index, t, task=ev.task or None, note=ev.note)
+            self._next_index += 1
+        elif self.w.open_episode is not None:
+            aborted = ev.event == "abort"
+            self.w.end_episode(t, aborted=aborted, note=ev.note)
+            self.aborted += aborted
+            self.complete += not aborted
+        else:
+            log.warning("%s: '%s' without an open episode, ignored", self.keys.episode, ev.event)
+
+    def handle(self, key: str, payload: bytes) -> None:
+        k = self.keys
+        try:
+            if key == k.state:
+                self.state(RobotState.decode(payload, key))
+            elif key == k.cmd_ee_velocity:
+                c = VelocityCommand.decode(payload, key)
+                self.w.write(self.t_cmd, VelocityCommand.SCHEMA_NAME, c, c.t)
+            elif key == k.wrench_external:
+                wr = WrenchStamped.decode(payload, key)
+                self.w.write(self.t_wrench, WrenchStamped.SCHEMA_NAME, wr, wr.t)
+            elif key == k.episode:
+                self.episode(EpisodeEvent.decode(payload, key), self.last_t)
+            else:
+                self.skipped["other keys"] += 1
+        except MessageError as e:
+            self.skipped["malformed"] += 1
+            if self.skipped["malformed"] in (1, 100, 10000):
+                log.warning("skipped: %s", e)
+
+    def close(self) -> None:
+        if self.w.open_episode is not None:
+            self.w.end_episode(self.last_t, note="recording stopped")
+            self.complete += 1
+
+
+def _query_info(session: Any, keys: Keys, timeout: float = 1.0) -> dict | None:
+    try:
+        for reply in session.get(keys.policy_info, timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+    except Exception as e:  # no policy, or a foreign answer: record without it
+        log.info("no policy info (%s)", e)
+    return None
+
+
+def record_from_zenoh(keyexpr: str, out: str | Path, duration: float | None,
+                      zenoh_options: ZenohOptions | None = None,
+                      stop: threading.Event | None = None) -> LiveSummary:
+    """Record what is published on ``keyexpr`` for ``duration`` s (None: until Ctrl-C/SIGTERM, or
+    until ``stop`` is set when another thread runs the recorder)."""
+    stop = stop or threading.Event()
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
+    keys = Keys(robot_of(keyexpr))
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    t0 = time.monotonic()
+    interrupted = False
+    writer = sink = None
+    with open_session(zenoh_options) as session:
+        sub = session.declare_subscriber(keyexpr, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
+        info = _query_info(session, keys)
+        try:
+            while (duration is None or time.monotonic() - t0 < duration) and not stop.is_set():
+                try:
+                    key, payload = inbox.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if writer is None:
+                    # the file starts with the first message: its metadata can then use the first state
+                    first = _first_state(key, payload, keys)
+                    writer = RecordingWriter(out, _run_metadata(info, "zenoh", keys.robot, first,
+                                                                {"keyexpr": keyexpr}), keys=keys)
+                    sink = _Sink(writer, keys, auto_episode=True)
+                sink.handle(key, payload)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            sub.undeclare()
+            if writer is None:     # nothing arrived: still a valid (empty) recording
+                writer = RecordingWriter(out, _run_metadata(info, "zenoh", keys.robot, None, {"keyexpr": keyexpr}),
+                                         keys=keys)
+                sink = _Sink(writer, keys, auto_episode=True)
+            while True:            # what is already queued belongs to the recording
+                try:
+                    sink.handle(*inbox.get_nowait())
+                except queue.Empty:
+                    break
+            sink.close()
+            writer.close()
+    return LiveSummary(out, "zenoh", keyexpr, time.monotonic() - t0, writer.message_count, sink.states,
+                       sink.complete, sink.aborted, sink.skipped, interrupted)
+
+
+def _first_state(key: str, payload: bytes, keys: Keys) -> RobotState | None:
+    if key != keys.state:
+        return None
+    try:
+        return RobotState.decode(payload, key)
+    except MessageError:
+        return None
+
+
+def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
+                  zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
+                  duration: float | None = None, task: str | None = None) -> LiveSummary:
+    """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
+    ``demos`` episodes delimited by ``<robot>/episode`` events, sampling states at ``rate`` Hz."""
+    from sim.node import NodeSettings, RobotNode
+
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
+    every = NOMINAL_RATE / rate
+    if not rate > 0 or abs(every - round(every)) > 1e-9:
+        raise RecordingError(f"--rate {rate:g} Hz must divide the robot's {NOMINAL_RATE:g} Hz tick rate")
+    every = int(round(every))
+    keys = Keys(robot)
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    stop = threading.Event()
+    t0 = time.monotonic()
+    spec = None
+    if task is not None:
+        from sim.tasks import get_task
+        spec = get_task(task)
+    run = RunMetadata(task=spec.name if spec else "teleop", kind=spec.kind if spec else "discrete",
+                      frame_origin=(spec.origin.tolist() if spec else [0.0, 0.0, 0.0]),
+                      frame_axes=(np.asarray(spec.axes).T.tolist() if spec else IDENTITY_AXES),
+                      plane=spec.plane if spec else "world (x, y, z)",
+                      target=(spec.to_task(spec.target).tolist() if spec else [0.0, 0.0, 0.0]),
+                      rate=NOMINAL_RATE / every, seed=seed, source="teleop", robot=robot,
+                      extra={"commands": keys.cmd_ee_velocity, "episodes": keys.episode})
+    interrupted = False
+    with open_session(zenoh_options) as session, RecordingWriter(out, run, keys=keys) as writer:
+        sink = _Sink(writer, keys, auto_episode=False)
+        ev_sub = session.declare_subscriber(keys.episode, lambda s: events.put(s.payload.to_bytes()))
+        wrench_topic = topic(keys.wrench_external)
+
+        def on_tick(state: RobotState, push: np.ndarray) -> None:
+            while True:
+                try:
+                    payload = events.get_nowait()
+                except queue.Empty:
+                    break
+                try:
+                    sink.episode(EpisodeEvent.decode(payload, keys.episode), state.t)
+                except MessageError as e:
+                    log.warning("skipped: %s", e)
+            if writer.open_episode is not None and state.seq % every == 0:
+                sink.state(state)
+                if np.any(push):
+                    writer.write(wrench_topic, WrenchStamped.SCHEMA_NAME,
+                                 WrenchStamped(t=state.t, force=push.tolist(), source="push"), state.t)
+            if sink.complete >= demos or (duration is not None and state.t >= duration):
+                stop.set()
+
+        node = RobotNode(session, NodeSettings(robot=robot, gui=gui, seed=seed, task=task))
+        try:
+            node.run(stop, on_tick=on_tick)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            ev_sub.undeclare()
+            node.world.close()
+            if writer.open_episode is not None:
+                writer.end_episode(sink.last_t, aborted=True, note="recording stopped inside the episode")
+                sink.aborted += 1
+    return LiveSummary(out, "teleop", keys.episode, time.monotonic() - t0, writer.message_count, sink.states,
+                       sink.complete, sink.aborted, sink.skipped, interrupted)

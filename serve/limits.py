@@ -1,0 +1,66 @@
+"""Bounds on the commanded end-effector velocity: speed and acceleration.
+
+A learned field is unbounded far from the demonstrations, and a model swap or a push can make the
+desired velocity jump; the robot only ever sees the output of :class:`VelocityLimiter`:
+
+    v  = v_des · min(1, v_max / |v_des|)                 (speed bound, direction kept)
+    v ← v_prev + clip_norm(v − v_prev, a_max · Δt)       (acceleration bound)
+
+Δt is the time between the states the commands answer (simulation time in lockstep, so the bound is
+deterministic). After a gap longer than ``restart_after`` (the watchdog fired, the robot restarted)
+the previous command is taken as zero: the arm accelerates again from rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+TICK = 1e-3   # s, the robot's control period
+
+
+@dataclass(frozen=True)
+class VelocityLimits:
+    max_speed: float = 0.25      # m/s; the Panda allows 1.7 m/s, a safe teaching speed is well below
+    max_accel: float = 2.5       # m/s²
+    restart_after: float = 0.1   # s between states after which the ramp restarts from rest
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed", "max_accel", "restart_after"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v}")
+
+
+def clip_norm(v: np.ndarray, bound: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v if n <= bound else v * (bound / n)
+
+
+class VelocityLimiter:
+    """Stateful: remembers the last command it let through and the time it answered."""
+
+    def __init__(self, limits: VelocityLimits = VelocityLimits()):
+        self.limits = limits
+        self._last = np.zeros(3)
+        self._t: float | None = None
+
+    def reset(self) -> None:
+        self._last, self._t = np.zeros(3), None
+
+    def __call__(self, v_desired: np.ndarray, t: float) -> np.ndarray:
+        """The bounded command for a desired velocity at time ``t`` (s); non-finite input -> zero."""
+        v = np.asarray(v_desired, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(v)):
+            v = np.zeros(3)
+        v = clip_norm(v, self.limits.max_speed)
+        dt = math.inf if self._t is None else t - self._t
+        if not 0.0 <= dt <= self.limits.restart_after:
+            # first command, a gap, or time went backwards (the robot restarted): ramp from rest,
+            # allowing one control tick's worth of acceleration
+            self._last, dt = np.zeros(3), TICK
+        v = self._last + clip_norm(v - self._last, self.limits.max_accel * dt)
+        self._last, self._t = v, t
+        return v.copy()

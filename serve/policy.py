@@ -1,0 +1,428 @@
+"""The policy node: robot state in, bounded end-effector velocity out, over zenoh.
+
+On each ``<robot>/state`` the node evaluates the learned motion at the end-effector position, bounds
+it (:mod:`serve.limits`) and publishes a ``lfd.VelocityCommand`` carrying the state's ``seq`` on
+``<robot>/cmd/ee_velocity``. Around that one hot path:
+
+- **threads, not callbacks** (DESIGN §5): zenoh callbacks only append the raw sample to a queue;
+  the control worker decodes, computes and publishes. Stale states (more than one queued) are
+  skipped so the answer always goes to the newest state.
+- **watchdog**: when no valid state arrived for ``watchdog`` seconds, the worker publishes zero
+  velocity at ``watchdog_rate`` until states come back (the robot also holds on its own deadline).
+- **bad input**: malformed, NaN or foreign (other schema, other frame) payloads are dropped, counted
+  and logged (first of each kind, then at most once a second) — never a crash.
+- **other publishers**: commands on the command key from any ``source`` but ours are reported.
+- **info**: the queryable ``<robot>/policy/info`` answers model metadata and live statistics (JSON).
+- **model swap**: a loader thread polls the model file's mtime and listens on ``<robot>/policy/model``
+  (payload: a path); a new model is loaded and checked off the hot path, then swapped in with one
+  reference assignment, so no tick is missed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import zenoh
+
+from serve.limits import VelocityLimiter, VelocityLimits
+from sim.messages import WORLD_FRAME, Keys, MessageError, RobotState, VelocityCommand
+from sim.transport import json_encoding
+
+log = logging.getLogger("serve.policy")
+
+LATENCY_WINDOW = 4096   # samples kept for the latency percentiles
+RATE_WINDOW = 1.0       # s over which the state rate is measured
+
+
+class PolicyError(RuntimeError):
+    """A model that cannot be served (unreadable, wrong dimension, non-finite output)."""
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    model_path: Path
+    robot: str = "panda"
+    limits: VelocityLimits = VelocityLimits()
+    watchdog: float = 0.05          # s without a valid state before zero velocity is sent
+    watchdog_rate: float = 100.0    # Hz of zero commands while states are missing
+    poll_model: float = 0.25        # s between checks of the model file's mtime
+    source: str = ""                # name in our commands; default "serve.policy/<zenoh id>"
+
+
+def load_servable(path: Path) -> Any:
+    """Load a model file and check it can drive the arm (3-D world positions, finite output)."""
+    from learn import load_model  # learn depends on torch: import only when a model is loaded
+
+    try:
+        model = load_model(path)
+    except Exception as e:  # the loader's own errors already name the file
+        msg = str(e) if str(path) in str(e) else f"{path}: {e}"
+        raise PolicyError(msg) from None
+    if model.dim != 3:
+        raise PolicyError(f"{path}: model takes {model.dim}-D positions; serving needs 3-D world "
+                          "positions (fit it with a task frame)")
+    probe = np.asarray(model.target_world, dtype=np.float64).reshape(-1)
+    try:
+        v = np.asarray(model.velocity(probe + 0.01))
+    except Exception as e:
+        raise PolicyError(f"{path}: model cannot be evaluated ({e})") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise PolicyError(f"{path}: model gives a non-finite or misshaped velocity near its target")
+    return model
+
+
+def model_summary(model: Any, path: Path | None) -> dict:
+    meta = getattr(model, "metadata", {}) or {}
+    return {
+        "path": str(path) if path else None,
+        "kind": getattr(model, "kind", None),
+        "target_world": [float(x) for x in np.asarray(model.target_world).reshape(-1)],
+        "metadata": json.loads(json.dumps(meta, default=str)),
+    }
+
+
+class _Throttled:
+    """Logs the first event of each kind, then at most one summary line per second per kind."""
+
+    def __init__(self, logger: logging.Logger):
+        self.logger, self._last, self._suppressed = logger, {}, {}
+
+    def warn(self, kind: str, msg: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(kind, -1e9) >= 1.0:
+            extra = self._suppressed.pop(kind, 0)
+            self.logger.warning("%s%s", msg, f" (+{extra} more since last report)" if extra else "")
+            self._last[kind] = now
+        else:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+
+
+@dataclass
+class PolicyStats:
+    states: int = 0
+    commands: int = 0
+    stale_skipped: int = 0
+    dropped: dict[str, int] = field(default_factory=lambda: {"malformed": 0, "nonfinite": 0, "foreign": 0})
+    watchdog_trips: int = 0
+    zero_commands: int = 0
+    model_swaps: int = 0
+    model_errors: int = 0
+    unknown_publishers: dict[str, dict] = field(default_factory=dict)
+    latencies_us: deque = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
+    state_times: deque = field(default_factory=lambda: deque(maxlen=5000))
+    started: float = field(default_factory=time.monotonic)
+
+
+class PolicyNode:
+    """Runs on an open zenoh session; use as a context manager (``start``/``stop``)."""
+
+    def __init__(self, session: zenoh.Session, settings: PolicySettings, model: Any | None = None):
+        self.session, self.settings = session, settings
+        self.keys = Keys(settings.robot)
+        self.source = settings.source or f"serve.policy/{session.info.zid()}"
+        self._model_path = Path(settings.model_path)
+        self._model = model if model is not None else load_servable(self._model_path)
+        self._model_mtime = _mtime(self._model_path)
+        self._limiter = VelocityLimiter(settings.limits)
+        self._last_answered = (0, 0.0)
+        self.stats = PolicyStats()
+        self._lock = threading.Lock()          # guards stats read by the info thread
+        self._states: queue.SimpleQueue = queue.SimpleQueue()
+        self._side: queue.SimpleQueue = queue.SimpleQueue()   # commands seen, info queries, model puts
+        self._stop = threading.Event()
+        self._throttle = _Throttled(log)
+        self._threads: list[threading.Thread] = []
+        self._decls: list[Any] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "PolicyNode":
+        s, k = self.session, self.keys
+        self._pub = s.declare_publisher(k.cmd_ee_velocity, encoding=json_encoding(VelocityCommand.SCHEMA_NAME),
+                                        express=True, congestion_control=zenoh.CongestionControl.DROP)
+        now = time.perf_counter
+        self._decls = [
+            self._pub,
+            s.declare_subscriber(k.state, lambda smp: self._states.put((now(), smp))),
+            # our own commands are not delivered back (REMOTE): what arrives is someone else's
+            s.declare_subscriber(k.cmd_ee_velocity, lambda smp: self._side.put(("cmd", smp)),
+                                 allowed_origin=zenoh.Locality.REMOTE),
+            s.declare_subscriber(k.policy_model, lambda smp: self._side.put(("model", smp))),
+            s.declare_queryable(k.policy_info, lambda q: self._side.put(("info", q))),
+        ]
+        for target, name in ((self._control_loop, "policy-control"), (self._side_loop, "policy-side"),
+                             (self._watch_model_file, "policy-model-watch")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("policy up: %s (%s) on %s -> %s", self._model_path, getattr(self._model, "kind", "?"),
+                 k.state, k.cmd_ee_velocity)
+        return self
+
+    def stop(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._states.put(None)
+        self._side.put(None)
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._decls.clear()
+
+    def __enter__(self) -> "PolicyNode":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    @property
+    def model(self) -> Any:
+        return self._model
+
+    # ------------------------------------------------------------------ hot path
+    def _control_loop(self) -> None:
+        period = 1.0 / self.settings.watchdog_rate
+        last_state = None                      # armed by the first valid state: nothing to stop before
+        stale = False
+        while not self._stop.is_set():
+            timeout = self.settings.watchdog if not stale else period
+            try:
+                item = self._states.get(timeout=timeout)
+            except queue.Empty:
+                if last_state is not None and time.monotonic() - last_state >= self.settings.watchdog:
+                    if not stale:
+                        stale = True
+                        with self._lock:
+                            self.stats.watchdog_trips += 1
+                        log.warning("no valid state on %s for %.0f ms: commanding zero velocity",
+                                    self.keys.state, 1e3 * self.settings.watchdog)
+                    self._publish_zero()
+                continue
+            if item is None:
+                break
+            # every queued sample is checked (and counted); the newest valid state is answered
+            newest = self._valid(*item)
+            while True:
+                try:
+                    item = self._states.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    return
+                valid = self._valid(*item)
+                if valid is not None:
+                    if newest is not None:
+                        with self._lock:
+                            self.stats.stale_skipped += 1
+                    newest = valid
+            if newest is not None:
+                self._answer(*newest)
+                last_state = time.monotonic()
+                if stale:
+                    stale = False
+                    log.info("states back on %s", self.keys.state)
+
+    def _valid(self, t_recv: float, sample: zenoh.Sample) -> tuple[float, RobotState] | None:
+        state = self._valid_state(sample)
+        return None if state is None else (t_recv, state)
+
+    def _answer(self, t_recv: float, state: RobotState) -> None:
+        model = self._model   # one read: a swap in between changes the next tick, not this one
+        v_des = np.asarray(model.velocity(np.asarray(state.ee_position)), dtype=np.float64).reshape(-1)
+        if v_des.shape != (3,) or not np.all(np.isfinite(v_des)):
+            with self._lock:
+                self.stats.dropped["nonfinite"] += 1
+            self._throttle.warn("model-nonfinite", f"model gave a non-finite velocity at {state.ee_position}: "
+                                                   "commanding zero")
+            v_des = np.zeros(3)
+        v = self._limiter(v_des, state.t)
+        cmd = VelocityCommand(t=state.t, seq=state.seq, linear=v.tolist(), source=self.source)
+        self._pub.put(cmd.encode())
+        done = time.perf_counter()
+        self._last_answered = (state.seq, state.t)
+        with self._lock:
+            st = self.stats
+            st.states += 1
+            st.commands += 1
+            st.latencies_us.append((done - t_recv) * 1e6)
+            st.state_times.append(time.monotonic())
+
+    def _valid_state(self, sample: zenoh.Sample) -> RobotState | None:
+        key = str(sample.key_expr)
+        schema = _schema_of(sample)
+        if schema is not None and schema != RobotState.SCHEMA_NAME:
+            return self._drop("foreign", f"{key}: dropped a foreign message (schema {schema!r})")
+        try:
+            state = RobotState.decode(sample.payload.to_bytes(), key)
+        except MessageError as e:
+            kind = "nonfinite" if "non-finite" in str(e) else "malformed"
+            return self._drop(kind, f"dropped: {e}")
+        if state.frame_id != WORLD_FRAME:
+            return self._drop("foreign", f"{key}: dropped a state in frame {state.frame_id!r} "
+                                         f"(expected {WORLD_FRAME!r})")
+        return state
+
+    def _drop(self, kind: str, msg: str) -> None:
+        with self._lock:
+            self.stats.dropped[kind] += 1
+        self._throttle.warn(kind, msg)
+        return None
+
+    def _publish_zero(self) -> None:
+        self._limiter.reset()
+        # seq/t of the last state answered: a real-time robot takes the newest command (zero: stop),
+        # a lockstep robot sees a duplicate answer to an old state and ignores it
+        seq, t = self._last_answered
+        self._pub.put(VelocityCommand(t=t, seq=seq, linear=[0.0, 0.0, 0.0], source=self.source).encode())
+        with self._lock:
+            self.stats.zero_commands += 1
+
+    # ------------------------------------------------------------------ side channel
+    def _side_loop(self) -> None:
+        while True:
+            item = self._side.get()
+            if item is None:
+                return
+            kind, obj = item
+            try:
+                if kind == "cmd":
+                    self._note_command(obj)
+                elif kind == "info":
+                    obj.reply(self.keys.policy_info, json.dumps(self.info()).encode(),
+                              encoding=zenoh.Encoding.APPLICATION_JSON)
+                elif kind == "model":
+                    self._load_requested(obj)
+            except Exception as e:  # a side request must never take the node down
+                log.warning("%s request failed: %s", kind, e)
+            finally:
+                if kind == "info":
+                    obj.drop()
+
+    def _note_command(self, sample: zenoh.Sample) -> None:
+        try:
+            cmd = VelocityCommand.decode(sample.payload.to_bytes(), str(sample.key_expr))
+            source = cmd.source or "<no source>"
+        except MessageError:
+            source = "<malformed>"
+        if source == self.source:
+            return
+        with self._lock:
+            seen = self.stats.unknown_publishers.get(source)
+            if seen is None:
+                self.stats.unknown_publishers[source] = {"first_seen": time.time(), "count": 1}
+            else:
+                seen["count"] += 1
+        if seen is None:
+            log.warning("another publisher on %s: source %r (commands from two publishers fight; "
+                        "the robot follows the latest)", self.keys.cmd_ee_velocity, source)
+
+    def _load_requested(self, sample: zenoh.Sample) -> None:
+        try:
+            path = Path(sample.payload.to_bytes().decode().strip())
+        except UnicodeDecodeError:
+            log.warning("%s: payload is not a path", self.keys.policy_model)
+            return
+        self._swap(path)
+
+    def _watch_model_file(self) -> None:
+        while not self._stop.wait(self.settings.poll_model):
+            path = self._model_path
+            m = _mtime(path)
+            if m is not None and m != self._model_mtime:
+                self._model_mtime = m
+                self._swap(path)
+
+    def _swap(self, path: Path) -> bool:
+        try:
+            model = load_servable(path)
+        except PolicyError as e:
+            with self._lock:
+                self.stats.model_errors += 1
+            log.warning("model not swapped, keeping the current one: %s", e)
+            return False
+        self._model_path, self._model_mtime = path, _mtime(path)
+        self._model = model   # atomic: the control thread reads the reference once per tick
+        with self._lock:
+            self.stats.model_swaps += 1
+        log.info("model swapped: %s (%s)", path, getattr(model, "kind", "?"))
+        return True
+
+    # ------------------------------------------------------------------ statistics
+    def info(self) -> dict:
+        with self._lock:
+            st = self.stats
+            lat = np.array(st.latencies_us) if st.latencies_us else None
+            now = time.monotonic()
+            recent = sum(1 for t in st.state_times if now - t <= RATE_WINDOW)
+            out = {
+                "robot": self.settings.robot,
+                "source": self.source,
+                "model": model_summary(self._model, self._model_path),
+                "limits": {"max_speed": self.settings.limits.max_speed,
+                           "max_accel": self.settings.limits.max_accel},
+                "uptime_s": now - st.started,
+                "cpu_s": time.process_time(),
+                "rate_hz": recent / RATE_WINDOW,
+                "states": st.states,
+                "commands": st.commands,
+                "stale_skipped": st.stale_skipped,
+                "dropped": dict(st.dropped),
+                "watchdog_trips": st.watchdog_trips,
+                "zero_commands": st.zero_commands,
+                "model_swaps": st.model_swaps,
+                "model_errors": st.model_errors,
+                "unknown_publishers": {k: dict(v) for k, v in st.unknown_publishers.items()},
+                "latency_us": None if lat is None else {
+                    "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                    "max": float(lat.max()), "n": int(lat.size)},
+            }
+        return out
+
+
+def _schema_of(sample: zenoh.Sample) -> str | None:
+    """The schema name attached to a sample's encoding (``application/json;lfd.RobotState``)."""
+    enc = str(sample.encoding)
+    if ";" in enc:
+        return enc.split(";", 1)[1] or None
+    return None
+
+
+def _mtime(path: Path) -> tuple[int, int] | None:
+    """The file's (mtime, size): a changed file is reloaded."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_mtime_ns, st.st_size
+
+
+def query_info(session: zenoh.Session, robot: str = "panda", timeout: float = 2.0) -> dict:
+    """Ask a running policy for ``<robot>/policy/info`` (the first reply)."""
+    key = Keys(robot).policy_info
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    raise TimeoutError(f"{key}: no policy answered within {timeout} s")
+
+
+def run(settings: PolicySettings, session_factory: Callable[[], zenoh.Session],
+        stop: threading.Event) -> None:
+    """Serve until ``stop`` is set (the CLI sets it on Ctrl-C / SIGTERM)."""
+    model = load_servable(Path(settings.model_path))
+    with session_factory() as session, PolicyNode(session, settings, model=model):
+        while not stop.wait(0.2):
+            pass

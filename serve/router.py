@@ -1,0 +1,27 @@
+"""``serve router``: a zenoh router for several processes or hosts.
+
+No registry here ships ``zenohd``; a Python session in router mode routes the same protocol. By
+default it listens on ``tcp/127.0.0.1:7447`` only — where every node looks when given no
+``--connect`` (see :mod:`sim.transport`). ``--listen tcp/0.0.0.0:7447`` opens it to the network
+(pair that with a ``--config`` carrying TLS / access control).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from sim.transport import ZenohOptions, open_session
+
+log = logging.getLogger("serve.router")
+
+
+def run_router(opts: ZenohOptions, stop: threading.Event) -> None:
+    """Route until ``stop`` is set; logs the locators it listens on."""
+    if opts.mode != "router":
+        opts = ZenohOptions(mode="router", listen=opts.listen, connect=opts.connect, config_file=opts.config_file)
+    with open_session(opts) as session:
+        log.info("zenoh router %s up, listening on %s", session.info.zid(),
+                 ", ".join(opts.listen) or "tcp/127.0.0.1:7447")
+        while not stop.wait(0.5):
+            pass

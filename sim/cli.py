@@ -1,0 +1,92 @@
+"""``sim``: the simulated Panda as a zenoh node.
+
+    sim run                              real time, 1 kHz, follows panda/cmd/ee_velocity
+    sim run --lockstep --duration 10     each tick waits for the command answering its state
+    sim run --pushes human --task reach  start at the task's start pose, push the arm now and then
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from sim.messages import DEFAULT_ROBOT
+from sim.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
+
+
+def _position(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres, got {text!r}") from None
+    return x, y, z
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the robot as a zenoh node")
+    r.add_argument("--robot", default=DEFAULT_ROBOT, help="key prefix (default %(default)s)")
+    r.add_argument("--lockstep", action="store_true",
+                   help="each tick waits for the command answering its state (deterministic)")
+    r.add_argument("--duration", type=float, default=None, help="s of simulated time (default: until Ctrl-C)")
+    r.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz (default %(default)s)")
+    r.add_argument("--deadline", type=float, default=0.05,
+                   help="s after which a command is stale and the arm holds still (default %(default)s)")
+    r.add_argument("--lockstep-timeout", type=float, default=0.5,
+                   help="s a lockstep tick waits for its command (default %(default)s)")
+    r.add_argument("--wait", type=float, default=30.0,
+                   help="lockstep: s to wait for a subscriber to the states before ticking (default %(default)s)")
+    r.add_argument("--pushes", default="none", help="push preset (none, gentle, human, rough) or schedule file")
+    r.add_argument("--task", default=None, help="start at this task's start pose (e.g. reach, massage)")
+    r.add_argument("--start", type=_position, default=None, metavar="X,Y,Z",
+                   help="start with the end effector here (m, world; overrides --task)")
+    r.add_argument("--stiffness", type=float, default=2500.0,
+                   help="N/m of the Cartesian impedance (default %(default)s)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--gui", action="store_true", help="open PyBullet's window")
+    r.add_argument("--tick-log", type=Path, default=None, metavar="FILE.npz",
+                   help="write one row per tick (latency, command, position, push) at exit")
+    add_zenoh_arguments(r)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="sim: %(levelname)s: %(message)s", stream=sys.stderr)
+    from sim.node import NodeSettings, run_node
+
+    if not args.rate > 0:
+        print("sim: error: --rate must be positive", file=sys.stderr)
+        return 2
+    settings = NodeSettings(robot=args.robot, lockstep=args.lockstep, duration=args.duration,
+                            dt=1.0 / args.rate, deadline=args.deadline, lockstep_timeout=args.lockstep_timeout,
+                            wait_for_subscriber=args.wait,
+                            pushes=args.pushes, task=args.task, start_position=args.start, seed=args.seed,
+                            stiffness=args.stiffness,
+                            gui=args.gui, tick_log=args.tick_log)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    opts = options_from_args(args)
+    try:
+        stats = run_node(settings, lambda: open_session(opts), stop)
+    except (TransportError, ValueError, OSError, KeyError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"sim: error: {msg}", file=sys.stderr)
+        return 2
+    summary = {k: stats[k] for k in ("ticks", "commands", "malformed", "late", "lost", "timeouts", "holds",
+                                      "overruns", "latency_ms", "final_position", "cpu_s", "wall_s")
+               if k in stats}
+    print(json.dumps(summary), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""collect.live: a live zenoh recording of a running robot and a teleoperated recording, both
+validated like every recording (each message against its channel's schema, Foxglove's own too)
+and read back as demonstrations."""
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from collect.export import read_recording_demos
+from collect.live import record_from_zenoh, record_teleop
+from collect.reader import read_recording
+from sim.messages import EpisodeEvent, Keys, MessageError, RobotState, VelocityCommand
+from sim.transport import ZenohOptions, free_port, open_session
+from test_schemas_foxglove import validate_recording
+
+
+class _Answer:
+    """Answers each state with a constant velocity (worker thread; the callback only queues)."""
+
+    def __init__(self, session, keys, velocity):
+        self.inbox, self.keys, self.v = queue.SimpleQueue(), keys, velocity
+        self.pub = session.declare_publisher(keys.cmd_ee_velocity)
+        self.sub = session.declare_subscriber(keys.state, lambda s: self.inbox.put(s.payload.to_bytes()))
+        self.seen = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while (p := self.inbox.get()) is not None:
+            try:
+                s = RobotState.decode(p)
+            except MessageError:
+                continue
+            self.seen += 1
+            self.pub.put(VelocityCommand(t=s.t, seq=s.seq, linear=self.v, source="test").encode())
+
+    def close(self):
+        self.inbox.put(None)
+        self.thread.join(5)
+        self.sub.undeclare()
+        self.pub.undeclare()
+
+
+def test_record_from_zenoh_a_running_robot(tmp_path):
+    keys, port = Keys("ltest"), free_port()
+    pushes = tmp_path / "push.json"
+    pushes.write_text(json.dumps([{"t0": 0.3, "duration": 0.2, "force": [0, 15, 0], "label": "nudge"}]))
+    out = tmp_path / "live.mcap"
+    result, done = {}, threading.Event()
+    recorder = threading.Thread(target=lambda: result.update(s=record_from_zenoh(
+        f"{keys.robot}/**", out, None, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]), stop=done)))
+    recorder.start()
+    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robot", keys.robot, "--duration", "1.2",
+                            "--pushes", str(pushes), "--connect", f"tcp/127.0.0.1:{port}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+            answer = _Answer(s, keys, [0.0, 0.0, 0.04])
+            for _ in range(3000):
+                if answer.seen:
+                    break
+                time.sleep(0.01)
+            sim.communicate(timeout=60)
+            time.sleep(0.2)
+            done.set()                                # the robot is done: finalise the recording
+            answer.close()
+        recorder.join(30)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+    summary = result["s"]
+    counts = validate_recording(out)                    # every message against its channel's schema
+    assert summary.states > 800 and counts["/ltest/state"] == summary.states
+    for t in ("/ltest/joint_states", "/ltest/ee_pose", "/ltest/ee_twist"):
+        assert counts[t] == summary.states              # derived for Foxglove's panels
+    assert counts["/ltest/cmd/ee_velocity"] > 500 and counts["/ltest/wrench/external"] > 10
+    rec = read_recording(out)
+    assert rec.run.source == "zenoh" and rec.run.robot == "ltest"
+    assert len(rec.complete_episodes) == 1
+    ep = rec.complete_episodes[0]
+    assert ep.ee_position[-1, 2] - ep.ee_position[0, 2] > 0.01      # it followed the +z command
+    assert "nudge" in rec.wrenches.of_source("push").label
+    demos = read_recording_demos(out)                   # what `learn fit live.mcap` reads
+    assert len(demos) == 1 and demos.x[0].shape[1] == 3
+
+
+def test_malformed_messages_and_other_keys_are_counted_and_skipped(tmp_path):
+    port, out, result = free_port(), tmp_path / "junk.mcap", {}
+    rec = threading.Thread(target=lambda: result.update(s=record_from_zenoh(
+        "junk/**", out, 1.5, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]))))
+    rec.start()
+    time.sleep(0.5)
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        time.sleep(0.3)
+        block = zenoh.CongestionControl.BLOCK
+        for payload in (b"{not json", b"[]", b'{"seq": 1}'):
+            s.put("junk/state", payload, congestion_control=block)
+        s.put("junk/cmd/ee_velocity", b"{}", congestion_control=block)
+        s.put("junk/something/else", b"42", congestion_control=block)
+        rec.join(30)
+    summary = result["s"]
+    assert summary.skipped == {"other keys": 1, "malformed": 4} and summary.states == 0
+    validate_recording(out)                              # still a valid (empty) recording
+
+
+def test_record_teleop_episodes_start_and_end_on_zenoh_events(tmp_path):
+    keys, port = Keys("teleop"), free_port()
+    out = tmp_path / "teleop.mcap"
+    result = {}
+    rec = threading.Thread(target=lambda: result.update(s=record_teleop(
+        out, 2, 100.0, 0, False, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]), robot=keys.robot)))
+    rec.start()
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        states = queue.SimpleQueue()
+        sub = s.declare_subscriber(keys.state, lambda smp: states.put(1))
+        states.get(timeout=60)                          # the robot is up
+        cmd = s.declare_publisher(keys.cmd_ee_velocity)
+
+        def demo(i, v):
+            s.put(keys.episode, EpisodeEvent(t=0.0, episode=i, event="start", task="teleop").encode())
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:             # a joystick at ~200 Hz
+                cmd.put(VelocityCommand(t=0.0, seq=0, linear=v, source="joystick").encode())
+                time.sleep(0.005)
+            s.put(keys.episode, EpisodeEvent(t=0.0, episode=i, event="end").encode())
+            time.sleep(0.2)
+
+        demo(0, [0.05, 0.0, 0.0])
+        demo(1, [0.0, -0.05, 0.0])
+        rec.join(30)
+        sub.undeclare()
+        cmd.undeclare()
+    assert not rec.is_alive()
+    assert result["s"].episodes_complete == 2
+    validate_recording(out)
+    demos = read_recording_demos(out)
+    assert len(demos) == 2
+    dx = [x[-1] - x[0] for x in demos.x]
+    assert dx[0][0] > 0.01 and abs(dx[0][1]) < 0.005     # episode 0 went +x
+    assert dx[1][1] < -0.01 and abs(dx[1][0]) < 0.005    # episode 1 went -y

@@ -1,0 +1,156 @@
+"""sim.node (`sim run`): the robot as a separate zenoh process; the test is the commander."""
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from sim.messages import Keys, RobotState, VelocityCommand, WrenchStamped
+from sim.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
+
+ROBOT = "ntest"
+KEYS = Keys(ROBOT)
+
+
+def _sim(args, port, tick_log):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robot", ROBOT, "--tick-log", str(tick_log),
+                             "--listen", f"tcp/127.0.0.1:{port}", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _finish(p, timeout=60):
+    try:
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    return json.loads(err.strip().splitlines()[-1])       # the run's summary line
+
+
+class Commander:
+    """Answers every state (in a worker thread, never in the callback) with ``velocity(state)``."""
+
+    def __init__(self, session, velocity, source="test-commander"):
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.velocity, self.source = velocity, source
+        self.pub = session.declare_publisher(KEYS.cmd_ee_velocity)
+        self.sub = session.declare_subscriber(KEYS.state, lambda s: self.inbox.put(s.payload.to_bytes()))
+        self.states: list[RobotState] = []
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while True:
+            p = self.inbox.get()
+            if p is None:
+                return
+            s = RobotState.decode(p)
+            self.states.append(s)
+            v = self.velocity(s)
+            if v is not None:
+                self.pub.put(VelocityCommand(t=s.t, seq=s.seq, linear=list(v), source=self.source).encode())
+
+    def close(self):
+        self.inbox.put(None)
+        self.thread.join(5)
+        self.sub.undeclare()
+        self.pub.undeclare()
+
+
+def _wait_for(pred, timeout=30.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_stale_commands_make_the_arm_hold_still_and_malformed_floods_do_not_stop_it(tmp_path):
+    """Real time: commands stop -> hold at the first tick past the deadline; garbage is dropped."""
+    port, log = free_port(), tmp_path / "ticks.npz"
+    p = _sim(["--duration", "1.5", "--deadline", "0.05"], port, log)
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        # moves +x until state 700 (0.7 s), then goes silent (e.g. the policy died)
+        cmd = Commander(s, lambda st: [0.05, 0.0, 0.0] if st.seq < 700 else None)
+        flood = s.declare_publisher(KEYS.cmd_ee_velocity, congestion_control=zenoh.CongestionControl.BLOCK)
+        assert _wait_for(lambda: len(cmd.states) > 50)
+        for i in range(2000):                         # a flood of malformed commands while it moves
+            flood.put([b"{", b"null", b'{"seq": 1, "timestamp": {"sec": 0, "nsec": 0}, "linear": {"x": "NaN"}}',
+                       b"\x00" * 300][i % 4])
+        stats = _finish(p)
+        cmd.close()
+        flood.undeclare()
+    assert stats["ticks"] == 1500 and stats["malformed"] >= 2000
+    d = np.load(log)
+    hold, age, vcmd, pos = d["hold"], d["cmd_age"], d["velocity_cmd"], d["position"]
+    moving = np.flatnonzero(~hold)
+    assert moving.size > 100 and moving[-1] >= 700
+    last = moving[-1]
+    assert age[last] <= 0.05 < age[last + 1]          # hold starts at the first tick past the deadline
+    assert np.all(hold[last + 1:]) and np.allclose(vcmd[last + 1:], 0.0)
+    assert pos[last, 0] - pos[moving[0], 0] > 0.01     # it did follow the +x command
+    # it stops: over the remaining ~1 s it stays within 5 mm (at the commanded 5 cm/s it would go 5 cm)
+    assert np.abs(pos[last:] - pos[last]).max() < 5e-3
+
+
+def _lockstep_run(tmp_path, name, pushes):
+    port, log = free_port(), tmp_path / f"{name}.npz"
+    p = _sim(["--lockstep", "--duration", "0.6", "--pushes", str(pushes), "--start", "0.45,0.05,0.3"], port, log)
+    wrenches, alive = [], []
+    try:
+        with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+            lv = s.liveliness().declare_subscriber(KEYS.alive, lambda smp: alive.append(str(smp.kind)),
+                                                   history=True)
+            ws = s.declare_subscriber(KEYS.wrench_external, lambda smp: wrenches.append(smp.payload.to_bytes()))
+            target = np.array([0.5, 0.0, 0.3])
+            cmd = Commander(s, lambda st: 2.0 * (target - np.asarray(st.ee_position)))
+            assert _wait_for(lambda: len(cmd.states) > 10)
+            listening = listening_addresses(p.pid)
+            stats = _finish(p)
+            cmd.close()
+            _wait_for(lambda: len(alive) >= 2, 5.0)
+            ws.undeclare()
+            lv.undeclare()
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return stats, np.load(log), [WrenchStamped.decode(w) for w in wrenches], alive, listening
+
+
+def test_lockstep_is_deterministic_publishes_pushes_liveliness_and_listens_on_loopback_only(tmp_path):
+    pushes = tmp_path / "one_push.json"
+    pushes.write_text(json.dumps([{"t0": 0.1, "duration": 0.2, "force": [0.0, 20.0, 0.0], "label": "poke"}]))
+    a_stats, a, a_wrench, alive, listening = _lockstep_run(tmp_path, "a", pushes)
+    b_stats, b, _, _, _ = _lockstep_run(tmp_path, "b", pushes)
+    # every tick applied the command answering its own state, in both runs: identical physics
+    assert a_stats["timeouts"] == 0 and a_stats["lost"] == 0 and a_stats["ticks"] == 600
+    assert np.array_equal(a["cmd_seq"], np.arange(600))
+    assert np.array_equal(a["position"], b["position"])
+    # the push was applied and published with its label, ramping up and down
+    fy = [w.force[1] for w in a_wrench]
+    assert {w.label for w in a_wrench} == {"poke"}          # the trailing zero too
+    assert all(w.source == "push" for w in a_wrench)
+    assert max(fy) == pytest.approx(20.0, abs=0.1) and fy[-1] == 0.0
+    assert np.count_nonzero(a["push"][:, 1]) == len(fy) - 1
+    # liveliness: up while running, gone after
+    assert alive[:1] == ["SampleKind.PUT"] and "SampleKind.DELETE" in alive
+    assert listening and all(is_loopback(addr) for addr, _ in listening), listening
+
+
+def test_bad_pushes_file_is_one_line_error(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"t0": -1, "duration": 0.2, "force": [1, 2, 3]}]')
+    p = _sim(["--duration", "0.1", "--pushes", str(bad)], free_port(), tmp_path / "t.npz")
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and "bad.json" in err and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("sim: error:")

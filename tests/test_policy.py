@@ -1,0 +1,272 @@
+"""serve.policy: the policy node on real zenoh sessions (loopback, free ports) with a real trained model.
+
+The test plays the robot: it publishes ``lfd.RobotState`` messages and reads the commands back.
+"""
+
+import dataclasses
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from learn import Demos, fit, load_model, save_model
+from learn.train import PRESETS
+from serve.limits import VelocityLimits
+from serve.policy import PolicyNode, PolicySettings, query_info
+from sim.messages import Keys, RobotState, VelocityCommand
+from sim.transport import ZenohOptions, free_port, is_loopback, json_encoding, listening_addresses, open_session
+
+TARGET = np.array([0.5, 0.0, 0.3])
+ROBOT = "ptest"
+KEYS = Keys(ROBOT)
+
+
+def _demos(target: np.ndarray) -> Demos:
+    rng = np.random.default_rng(0)
+    xs, ts = [], []
+    for _ in range(4):
+        x0 = target + rng.uniform(-0.12, 0.12, 3)
+        t = np.linspace(0.0, 2.0, 200)
+        s = 1 - (10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5)
+        xs.append(target + s[:, None] * (x0 - target))
+        ts.append(t)
+    return Demos(xs, ts, source="synthetic reach", kind="discrete", meta={"units": "m"})
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory) -> Path:
+    settings = dataclasses.replace(PRESETS["fast"], iterations=60, rollout_weight=0.0)
+    motion = fit(_demos(TARGET), settings=settings, progress=False, evaluate=False)
+    path = tmp_path_factory.mktemp("models") / "reach.lfd"
+    save_model(path, motion)
+    return path
+
+
+def _moved(model_file: Path, offset, out: Path) -> Path:
+    """The same trained field with its target moved: a different motion, written atomically."""
+    m = load_model(model_file)
+    m.target = m.target + np.asarray(offset)
+    save_model(out, m)
+    return out
+
+
+def _state(seq: int, x, t: float | None = None) -> RobotState:
+    z7 = [0.0] * 7
+    return RobotState(t=seq * 1e-3 if t is None else t, seq=seq, joint_names=[f"j{i}" for i in range(7)],
+                      q=z7, dq=z7, tau=z7, ee_position=list(map(float, x)),
+                      ee_orientation=[1.0, 0.0, 0.0, 0.0], ee_linear_velocity=[0.0] * 3,
+                      ee_angular_velocity=[0.0] * 3)
+
+
+class Robot:
+    """The test's side: a session connected to the policy, publishing states, collecting commands."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        self.pub = session.declare_publisher(KEYS.state, encoding=json_encoding("lfd.RobotState"))
+        self.sub = session.declare_subscriber(KEYS.cmd_ee_velocity,
+                                              lambda s: self.commands.put(s.payload.to_bytes()))
+
+    def ask(self, state: RobotState, timeout: float = 2.0) -> VelocityCommand:
+        """Publish ``state`` until its answer arrives (the first ones may precede discovery)."""
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            self.pub.put(state.encode())
+            try:
+                while True:
+                    c = VelocityCommand.decode(self.commands.get(timeout=0.05))
+                    if c.seq == state.seq and abs(c.t - state.t) < 1e-9:
+                        return c
+            except queue.Empty:
+                continue
+        raise AssertionError(f"no answer to state {state.seq}")
+
+    def drain(self) -> list[VelocityCommand]:
+        out = []
+        while True:
+            try:
+                out.append(VelocityCommand.decode(self.commands.get_nowait()))
+            except queue.Empty:
+                return out
+
+
+@pytest.fixture
+def loop(model_file, tmp_path):
+    """A PolicyNode in this process on its own session, and the test's robot session."""
+    port = free_port()
+    served = tmp_path / "served.lfd"
+    served.write_bytes(model_file.read_bytes())
+    settings = PolicySettings(model_path=served, robot=ROBOT, limits=VelocityLimits(max_speed=0.2, max_accel=4.0),
+                              watchdog=0.05, poll_model=0.05, source="policy-under-test")
+    with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"])) as ps, \
+            open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as rs:
+        with PolicyNode(ps, settings) as node:
+            robot = Robot(rs)
+            yield node, robot, served
+
+
+def test_answers_each_state_with_its_seq_bounded_and_towards_the_target(loop):
+    node, robot, _ = loop
+    x = TARGET + np.array([0.3, 0.2, -0.1])             # far: the learned speed is above the bound
+    speeds = []
+    for seq in range(200):
+        c = robot.ask(_state(seq, x))
+        v = np.asarray(c.linear)
+        speeds.append(np.linalg.norm(v))
+        assert c.source == "policy-under-test"
+    assert max(speeds) <= 0.2 + 1e-9
+    assert np.all(np.diff(speeds) <= 4.0 * 1e-3 + 1e-9)       # acceleration bound per 1 ms state
+    raw = float(np.linalg.norm(node.model.velocity(x)))
+    assert speeds[-1] == pytest.approx(min(raw, 0.2))    # the learned speed, bounded
+    assert np.dot(v, TARGET - x) > 0.9 * np.linalg.norm(v) * np.linalg.norm(TARGET - x) * 0.5
+    for _ in range(100):                                  # the last answer's statistics land just after it
+        info = node.info()
+        if info["states"] >= 200:
+            break
+        time.sleep(0.01)
+    assert info["states"] >= 200 and info["latency_us"]["n"] >= 200
+    assert info["model"]["kind"] == "discrete"
+
+
+def test_flood_of_malformed_nan_and_foreign_messages_is_dropped_and_counted(loop):
+    node, robot, _ = loop
+    s = robot.session
+    block = zenoh.CongestionControl.BLOCK              # every message of the flood reaches the node
+    flood = s.declare_publisher(KEYS.state, congestion_control=block)
+    foreign = s.declare_publisher(KEYS.state, encoding=json_encoding("foxglove.PoseInFrame"),
+                                  congestion_control=block)
+    nan_state = _state(5, [float("nan"), 0.0, 0.3]).to_json()
+    nan_state["ee_pose"]["position"]["x"] = "NaN"
+    bad_payloads = [b"", b"\xff\xfe not json", b"[1, 2, 3]", b'{"seq": -1}', json.dumps(nan_state).encode(),
+                    json.dumps({**_state(6, TARGET).to_json(), "frame_id": "camera"}).encode()]
+    for i in range(3000):
+        flood.put(bad_payloads[i % len(bad_payloads)])
+        if i % 10 == 0:
+            foreign.put(_state(7, TARGET).encode())
+    for seq in range(10, 20):                          # the loop still answers
+        c = robot.ask(_state(seq, TARGET + 0.05))
+        assert np.all(np.isfinite(c.linear))
+    info = query_info(robot.session, ROBOT)             # the queryable, over zenoh
+    d = info["dropped"]
+    assert d["malformed"] > 100 and d["foreign"] > 100 and d["nonfinite"] > 100, d
+    assert info["states"] >= 10
+    foreign.undeclare()
+    flood.undeclare()
+
+
+def test_watchdog_sends_zero_velocity_when_states_stop(loop):
+    node, robot, _ = loop
+    x = TARGET + np.array([0.1, 0.0, 0.0])
+    for seq in range(50):
+        c = robot.ask(_state(seq, x))
+    assert np.linalg.norm(c.linear) > 0.01
+    robot.drain()
+    time.sleep(0.3)                                    # states stopped
+    after = robot.drain()
+    assert after, "the watchdog publishes while states are missing"
+    assert all(np.allclose(c.linear, 0.0) for c in after)
+    assert node.info()["watchdog_trips"] == 1
+    c = robot.ask(_state(60, x, t=1.0))               # states back: motion resumes from rest
+    assert 0 < np.linalg.norm(c.linear) <= 4.0 * 1e-3 + 1e-12
+
+
+def test_second_unknown_publisher_on_the_command_key_is_reported(loop, caplog):
+    node, robot, _ = loop
+    intruder = robot.session.declare_publisher(KEYS.cmd_ee_velocity)
+    with caplog.at_level("WARNING", logger="serve.policy"):
+        for _ in range(40):
+            intruder.put(VelocityCommand(t=0.0, seq=1, linear=[0.1, 0, 0], source="joystick").encode())
+            time.sleep(0.01)
+            if "joystick" in node.info()["unknown_publishers"]:
+                break
+    pubs = node.info()["unknown_publishers"]
+    assert "joystick" in pubs and pubs["joystick"]["count"] >= 1
+    assert "policy-under-test" not in pubs                 # our own commands are not "unknown"
+    assert any("joystick" in r.getMessage() for r in caplog.records)
+    intruder.undeclare()
+
+
+def _answers_while(robot, x, seconds: float, start_seq: int):
+    """Publish states at ~500 Hz for ``seconds``; every one must be answered."""
+    out, seq, t_end = [], start_seq, time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        out.append(robot.ask(_state(seq, x, t=seq * 1e-3), timeout=1.0))
+        seq += 1
+    return out, seq
+
+
+def test_model_file_swap_and_put_change_the_motion_without_missing_a_state(loop, model_file, tmp_path):
+    node, robot, served = loop
+    x = TARGET.copy()                                   # at the first target: no motion
+    before, seq = _answers_while(robot, x, 0.3, 0)
+    assert np.linalg.norm(before[-1].linear) < 0.02
+    # 1) the served file is replaced on disk (atomically, as save_model does): target 10 cm along +y
+    _moved(model_file, [0.0, 0.1, 0.0], served)
+    swapped, seq = _answers_while(robot, x, 1.0, seq)
+    assert node.info()["model_swaps"] == 1
+    assert swapped[-1].linear[1] > 0.05                # now it moves towards +y
+    # 2) a put on <robot>/policy/model names another file: target 10 cm along -x
+    other = _moved(model_file, [-0.1, 0.0, 0.0], tmp_path / "other.lfd")
+    robot.session.put(KEYS.policy_model, str(other).encode())
+    put, seq = _answers_while(robot, x, 1.0, seq)
+    assert node.info()["model_swaps"] == 2
+    assert put[-1].linear[0] < -0.05
+    # 3) a bad path keeps the current model
+    robot.session.put(KEYS.policy_model, str(tmp_path / "missing.lfd").encode())
+    (tmp_path / "junk.lfd").write_bytes(b"not a model")
+    robot.session.put(KEYS.policy_model, str(tmp_path / "junk.lfd").encode())
+    kept, seq = _answers_while(robot, x, 0.4, seq)
+    info = node.info()
+    assert info["model_errors"] == 2 and info["model_swaps"] == 2
+    assert kept[-1].linear[0] < -0.05
+    assert info["model"]["path"] == str(other)
+
+
+def _serve(args, port):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "serve.cli", *args, "--listen", f"tcp/127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_serve_start_bad_model_is_one_line_error(tmp_path):
+    bad = tmp_path / "bad.lfd"
+    bad.write_bytes(b"\x89PNG not a model")
+    p = _serve(["start", "--model", str(bad)], free_port())
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 2
+    assert err.strip().splitlines()[-1].startswith("serve: error:") and "bad.lfd" in err
+    assert "Traceback" not in err
+
+
+def test_serve_start_answers_info_and_stops_cleanly_on_ctrl_c(model_file):
+    port = free_port()
+    p = _serve(["start", "--model", str(model_file), "--robot", ROBOT], port)
+    try:
+        with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+            info = None
+            for _ in range(100):
+                try:
+                    info = query_info(s, ROBOT, timeout=0.5)
+                    break
+                except TimeoutError:
+                    time.sleep(0.1)
+            assert info is not None and info["model"]["path"] == str(model_file)
+        listening = listening_addresses(p.pid)
+        assert ("127.0.0.1", port) in listening and all(is_loopback(a) for a, _ in listening), listening
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert "Traceback" not in err
