@@ -21,7 +21,7 @@ bench: $(STAMP)
 	$(PY) -m bench.run
 
 demo: $(STAMP)
-	$(PY) -m learn.demo --out out
+	$(PY) -m serve.demo --out out
 
 clean:
 	rm -rf $(VENV) out
