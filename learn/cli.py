@@ -1,6 +1,6 @@
 """``learn`` — fit, check and benchmark stable motions (a thin layer over the library).
 
-    learn fit SOURCE -o MODEL [--kind discrete|periodic] [--preset fast|paper] [--seed N]
+    learn fit SOURCE -o MODEL [--kind discrete|periodic] [--preset fast|accurate|paper] [--seed N]
     learn check MODEL [--samples N]
     learn bench lasa [--shapes A B ...] [--scale 100] [--out DIR]
     learn bench periodic [--out DIR]
@@ -21,6 +21,9 @@ from learn.data import DemoError
 from learn.modelfile import ModelFileError
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+# the names of learn.train.PRESETS, spelled here so that parsing arguments does not import torch
+# (tests/test_cli.py checks the two agree)
+PRESET_NAMES = ("fast", "accurate", "paper")
 
 
 class UsageError(Exception):
@@ -170,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("source", help="lasa:<Shape>, cycle:<name>, demos.npz or run.mcap")
     f.add_argument("-o", "--output", required=True, help="model file to write (the figure goes to MODEL.png)")
     f.add_argument("--kind", choices=("discrete", "periodic"), help="default: from the source, else discrete")
-    f.add_argument("--preset", choices=("fast", "paper"), default="fast", help="training settings")
+    f.add_argument("--preset", choices=PRESET_NAMES, default="fast",
+                   help="training settings: fast (default), accurate (slower, closer fit), paper (the paper's)")
     f.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
     f.add_argument("--iterations", type=int, default=None, help=argparse.SUPPRESS)   # tests, quick looks
     f.add_argument("--subsample", type=int, default=None, help=argparse.SUPPRESS)    # every k-th sample
@@ -188,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--shapes", nargs="+", metavar="SHAPE", help="LASA shapes (default: all 30)")
     b.add_argument("--scale", type=float, default=1.0, help="multiply positions before SEA/Vrmse (paper: 100)")
     b.add_argument("--out", default="bench/results", help="output directory")
-    b.add_argument("--preset", choices=("fast", "paper"), default="fast")
+    b.add_argument("--preset", choices=PRESET_NAMES, default="fast")
     b.add_argument("--iterations", type=int, default=None, help=argparse.SUPPRESS)
     b.set_defaults(run=cmd_bench)
     return p

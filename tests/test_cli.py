@@ -88,3 +88,10 @@ def test_bad_model_files_and_usage_give_one_line_errors(tmp_path, fitted):
     assert_one_line_error(learn("fit", "lasa:Line", "-o", str(tmp_path / "no" / "m.lfd")), "does not exist")
     assert_one_line_error(learn("bench", "lasa", "--shapes", "Nope"), "unknown LASA shape")
     assert_one_line_error(learn("frobnicate"), "invalid choice")
+
+
+def test_preset_names_offered_by_the_cli_are_the_training_presets():
+    from learn.cli import PRESET_NAMES
+    from learn.train import PRESETS
+
+    assert set(PRESET_NAMES) == set(PRESETS)
