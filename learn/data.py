@@ -253,6 +253,21 @@ def load_cycle(name: str) -> Demos:
     return make_cycle_demos(name)
 
 
+def synthetic_reach(target: np.ndarray, n_demos: int = 4, spread: float = 0.12, duration: float = 2.0,
+                    samples: int = 200, seed: int = 0) -> Demos:
+    """Straight minimum-jerk reaches (metres) from random starts within ``spread`` of ``target``.
+
+    A small, known point-to-point motion for tests and benchmarks that need a trained model fast.
+    """
+    rng = np.random.default_rng(seed)
+    target = np.asarray(target, dtype=np.float64)
+    t = np.linspace(0.0, duration, samples)
+    tau = t / duration
+    remaining = 1 - (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)      # minimum-jerk: bell-shaped speed
+    xs = [target + remaining[:, None] * rng.uniform(-spread, spread, target.shape) for _ in range(n_demos)]
+    return Demos(xs, [t.copy() for _ in xs], source="synthetic reach", kind="discrete", meta={"units": "m"})
+
+
 # ---------------------------------------------------------------- dispatch
 def load_demos(source: str) -> Demos:
     """``lasa:<Shape>``, ``cycle:<name>``, a ``.npz`` file or a ``.mcap`` recording -> validated :class:`Demos`."""

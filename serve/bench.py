@@ -166,20 +166,12 @@ def _floor(settings: BenchSettings, sizes: tuple[int, int], tmp: Path) -> dict:
 
 def _bench_model(tmp: Path) -> tuple[Path, np.ndarray]:
     """A small point-to-point model trained here (same architecture as ``learn fit``'s default)."""
-    from learn import Demos, fit, load_model, save_model
+    from learn import fit, load_model, save_model
+    from learn.data import synthetic_reach
     from learn.train import PRESETS
 
     target = np.array([0.5, 0.0, 0.3])
-    rng = np.random.default_rng(0)
-    xs, ts = [], []
-    for _ in range(4):
-        x0 = target + rng.uniform(-0.12, 0.12, 3)
-        t = np.linspace(0.0, 2.0, 200)
-        s = 1 - (10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5)
-        xs.append(target + s[:, None] * (x0 - target))
-        ts.append(t)
-    motion = fit(Demos(xs, ts, source="bench reach", kind="discrete", meta={"units": "m"}),
-                 settings=dataclasses.replace(PRESETS["fast"], iterations=100, rollout_weight=0.0),
+    motion = fit(synthetic_reach(target), settings=dataclasses.replace(PRESETS["fast"], iterations=100, rollout_weight=0.0),
                  progress=False, evaluate=False)
     path = tmp / "bench_reach.lfd"
     save_model(path, motion)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from learn import Demos, fit, save_model
+from learn.data import synthetic_reach
 from learn.fit import learned_cycle
 from learn.train import PRESETS
 from sim.tasks import get_task
@@ -27,17 +28,7 @@ def _fast(iterations):
 
 @pytest.fixture(scope="module")
 def reach_model(tmp_path_factory):
-    target = np.array([0.5, 0.0, 0.3])
-    rng = np.random.default_rng(0)
-    xs, ts = [], []
-    for _ in range(4):
-        x0 = target + rng.uniform(-0.12, 0.12, 3)
-        t = np.linspace(0.0, 2.0, 200)
-        s = 1 - (10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5)
-        xs.append(target + s[:, None] * (x0 - target))
-        ts.append(t)
-    motion = fit(Demos(xs, ts, source="synthetic reach", kind="discrete", meta={"units": "m"}),
-                 settings=_fast(60), progress=False, evaluate=False)
+    motion = fit(synthetic_reach(np.array([0.5, 0.0, 0.3])), settings=_fast(60), progress=False, evaluate=False)
     path = tmp_path_factory.mktemp("m") / "reach.lfd"
     save_model(path, motion)
     return path, motion

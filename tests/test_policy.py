@@ -19,6 +19,7 @@ import pytest
 import zenoh
 
 from learn import Demos, fit, load_model, save_model
+from learn.data import synthetic_reach
 from learn.train import PRESETS
 from serve.limits import VelocityLimits
 from serve.policy import PolicyNode, PolicySettings, query_info
@@ -31,15 +32,7 @@ KEYS = Keys(ROBOT)
 
 
 def _demos(target: np.ndarray) -> Demos:
-    rng = np.random.default_rng(0)
-    xs, ts = [], []
-    for _ in range(4):
-        x0 = target + rng.uniform(-0.12, 0.12, 3)
-        t = np.linspace(0.0, 2.0, 200)
-        s = 1 - (10 * (t / 2) ** 3 - 15 * (t / 2) ** 4 + 6 * (t / 2) ** 5)
-        xs.append(target + s[:, None] * (x0 - target))
-        ts.append(t)
-    return Demos(xs, ts, source="synthetic reach", kind="discrete", meta={"units": "m"})
+    return synthetic_reach(target)
 
 
 @pytest.fixture(scope="module")
