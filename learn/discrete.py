@@ -45,7 +45,15 @@ Training (``fit_discrete``), two phases run by :func:`learn.train.optimise`:
    ``rollout_horizon`` steps and penalise the position error against the demo. With the defaults
    (stride 50, horizon 20) each LASA demo is one segment from its first point to its end. Velocity
    error alone lets timing drift accumulate along the rollout (DESIGN §2): on Leaf_1, 1500
-   velocity-only iterations give SEA 383 mm², the "fast" preset 176 and "accurate" 132.
+   velocity-only iterations give SEA 383 mm², the "fast" preset 189.
+
+Training is bound by PyTorch's per-op overhead (small tensors, a long sequential RK4 graph), so
+the field is computed with fused multiply-adds and the z-independent parts (F(0), α, 2κρ²) once per
+iteration (:meth:`DiscreteDS.constants`), not once per RK4 stage: a rollout iteration costs ~22%
+less for the same numbers. Short multiple-shooting windows (horizon 5 from every sub-sampled demo
+point) were measured too and are not used: cheaper, but they lose the drift correction of the full
+rollout (hard-subset SEA: Leaf_1 417 vs 176, Sshape 398 vs 363 mm²), as did a coarser RK4 step
+(stride 75: WShape 440 vs 134 mm², and a grid start of Line failing to converge).
 """
 
 from __future__ import annotations
@@ -126,13 +134,13 @@ class DiscreteDS(nn.Module):
         return self.config.speed_bound * torch.tanh(self.f_layers[-1](h))
 
     def G_and_grad(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """G(u) = softplus(MLP(u)) and its gradient dG/du by a hand-written backward pass."""
+        """G(u) = softplus(MLP(u)) (N, 1) and its gradient dG/du (N, k) by a hand-written backward pass."""
         hs, h = [], u
         for layer in self.g_layers[:-1]:
             h = torch.tanh(layer(h))
             hs.append(h)
-        pre = self.g_layers[-1](h)[:, 0]
-        grad = torch.sigmoid(pre)[:, None] * self.g_layers[-1].weight       # (N, H_last)
+        pre = self.g_layers[-1](h)                                            # (N, 1)
+        grad = torch.sigmoid(pre) * self.g_layers[-1].weight                  # (N, H_last)
         for layer, h in zip(reversed(self.g_layers[:-1]), reversed(hs)):
             grad = (grad * (1 - h * h)) @ layer.weight
         return nn.functional.softplus(pre), grad
@@ -147,26 +155,38 @@ class DiscreteDS(nn.Module):
 
     # -- the Lyapunov function and the field -------------------------------------------------
     def lyapunov_and_grad(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        V, gV, _ = self._lyapunov_terms(z)
+        return V[:, 0], gV
+
+    def _lyapunov_terms(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """V (N, 1), ∇V (N, k) and r² (N, 1)."""
         rr = (z * z).sum(1, keepdim=True)
-        r_safe = (rr + torch.finfo(z.dtype).tiny).sqrt()
-        u, r = z / r_safe, rr / r_safe          # r = |z|, but exactly 0 with a finite derivative at z = 0
+        inv_r = (rr + torch.finfo(z.dtype).tiny).rsqrt()
+        u, r = z * inv_r, rr * inv_r            # r = |z|, but exactly 0 with a finite derivative at z = 0
         G, dG = self.G_and_grad(u)
-        k = (G + self.config.delta)[:, None]
-        grad = 2 * k * z + r * (dG - (dG * u).sum(1, keepdim=True) * u)
-        return k[:, 0] * rr[:, 0], grad
+        k = G + self.config.delta
+        tangential = torch.addcmul(dG, (dG * u).sum(1, keepdim=True), u, value=-1)   # (I − u uᵀ) ∇_u G
+        return k * rr, torch.addcmul(r * tangential, k, z, value=2), rr
 
     def lyapunov(self, z: torch.Tensor) -> torch.Tensor:
         return self.lyapunov_and_grad(z)[0]
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        c, tiny = self.config, torch.finfo(z.dtype).tiny
-        V, gV = self.lyapunov_and_grad(z)
-        Fz = self.F(torch.cat([z, torch.zeros_like(z[:1])]))   # F(0) in the same pass
-        ft = Fz[:-1] - Fz[-1:]
-        gg, s, rr = (gV * gV).sum(1), (gV * ft).sum(1), (z * z).sum(1)
-        beta = 2 * self.kappa * V / (1 + rr / c.rho ** 2)                   # = κ ∇V·z / (1 + r²/ρ²)
-        normal = s + self.alpha * s * s / (1 + (gg + tiny).sqrt()) + beta
-        return ft - (normal / (gg + tiny))[:, None] * gV
+    def constants(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parts of the field that do not depend on z — F(0), α, 2κρ² — computed once per
+        training iteration and shared by every RK4 stage (training is per-op-overhead bound)."""
+        return (self.F(self.f_layers[0].weight.new_zeros(1, self.config.dim)), self.alpha,
+                2 * self.kappa * self.config.rho ** 2)
+
+    def forward(self, z: torch.Tensor, constants: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        # the equations of the module docstring, with fused multiply-adds (training is bound by per-op cost)
+        F0, alpha, two_kappa_rho2 = constants if constants is not None else self.constants()
+        V, gV, rr = self._lyapunov_terms(z)
+        ft = self.F(z) - F0
+        gg = (gV * gV).sum(1, keepdim=True) + torch.finfo(z.dtype).tiny
+        s = (gV * ft).sum(1, keepdim=True)
+        beta = two_kappa_rho2 * V / (rr + self.config.rho ** 2)             # = 2κV / (1 + r²/ρ²)
+        normal = torch.addcdiv(s + beta, alpha * s * s, 1 + gg.sqrt())      # s + α s²/(1 + |∇V|) + β
+        return torch.addcmul(ft, normal / gg, gV, value=-1)
 
     def to_field(self) -> "DiscreteField":
         arrays = {}
@@ -308,12 +328,13 @@ class DiscreteField:
 
 # -- training ---------------------------------------------------------------------------------
 
-def _rk4_step(model: nn.Module, z: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
-    k1 = model(z)
-    k2 = model(z + 0.5 * dt * k1)
-    k3 = model(z + 0.5 * dt * k2)
-    k4 = model(z + dt * k3)
-    return z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+def _rk4_step(model: "DiscreteDS", z: torch.Tensor, dt: torch.Tensor, half_dt: torch.Tensor,
+              sixth_dt: torch.Tensor, constants: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    k1 = model(z, constants)
+    k2 = model(torch.addcmul(z, half_dt, k1), constants)
+    k3 = model(torch.addcmul(z, half_dt, k2), constants)
+    k4 = model(torch.addcmul(z, dt, k3), constants)
+    return torch.addcmul(z, sixth_dt, k1 + k4 + 2 * (k2 + k3))
 
 
 @dataclass
@@ -350,7 +371,7 @@ class FitOptions:
     """Model and loss choices for :func:`fit_discrete` that are not optimiser settings."""
     config: DiscreteConfig = field(default_factory=DiscreteConfig)
     rollout_stride: int = 50          # sub-sample the demos by this for the rollout loss (RK4 step = stride·dt)
-    velocity_stride: int = 4          # sub-sample the demos by this for the velocity loss (1000-sample demos are redundant)
+    velocity_stride: int = 8          # sub-sample the demos by this for the velocity loss (1000-sample demos are redundant)
 
 
 def _checked_demos(z: list[np.ndarray], t: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -394,30 +415,37 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettin
     model = DiscreteDS(cfg)
     gen = torch.Generator().manual_seed(settings.seed)
 
-    def velocity_loss() -> torch.Tensor:
+    def velocity_loss(constants: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         if settings.batch is None or settings.batch >= len(X):
             xb, yb = X, Y
         else:
             idx = torch.randint(len(X), (settings.batch,), generator=gen)
             xb, yb = X[idx], Y[idx]
-        return ((model(xb) - yb) ** 2).sum(1).mean() / v_scale
+        return ((model(xb, constants) - yb) ** 2).sum(1).mean() / v_scale
 
-    def rollout_loss() -> torch.Tensor:
+    def rollout_loss(constants: tuple[torch.Tensor, ...]) -> torch.Tensor:
         m = len(segs.start)
         idx = (torch.randperm(m, generator=gen)[:settings.rollout_segments]
-               if settings.rollout_segments < m else torch.arange(m))
-        zk, err = segs.start[idx], 0.0
-        for h in range(segs.target.shape[1]):
-            zk = _rk4_step(model, zk, segs.dt[idx, h])
-            err = err + ((zk - segs.target[idx, h]) ** 2).sum(1).mean()
-        return err / segs.target.shape[1] / p_scale
+               if settings.rollout_segments < m else None)
+        start, target, dt = ((segs.start, segs.target, segs.dt) if idx is None
+                             else (segs.start[idx], segs.target[idx], segs.dt[idx]))
+        half_dt, sixth_dt = 0.5 * dt, dt / 6
+        zk, path = start, []
+        for steps in zip(dt.unbind(1), half_dt.unbind(1), sixth_dt.unbind(1)):
+            zk = _rk4_step(model, zk, *steps, constants)
+            path.append(zk)
+        return ((torch.stack(path, 1) - target) ** 2).sum(2).mean() / p_scale
 
     result = optimise(model, lambda k: velocity_loss(), settings, "fit discrete", progress=progress)
     iterations, seconds = result.iterations, result.seconds
     if segs is not None:
         phase2 = replace(settings, lr=settings.rollout_lr, iterations=settings.rollout_iterations)
-        result = optimise(model, lambda k: velocity_loss() + settings.rollout_weight * rollout_loss(),
-                          phase2, "fit discrete (rollout)", progress=progress)
+
+        def combined_loss() -> torch.Tensor:
+            constants = model.constants()
+            return velocity_loss(constants) + settings.rollout_weight * rollout_loss(constants)
+
+        result = optimise(model, lambda k: combined_loss(), phase2, "fit discrete (rollout)", progress=progress)
         iterations, seconds = iterations + result.iterations, seconds + result.seconds
     field_ = model.double().to_field()
     info = {"iterations": iterations, "final_loss": result.final_loss, "best_loss": result.best_loss,

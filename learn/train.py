@@ -39,8 +39,8 @@ class TrainSettings:
     # Second phase (models that support it): velocity loss + rollout_weight · multiple-shooting
     # position loss, for rollout_iterations more iterations starting at rollout_lr. It is a separate
     # optimise() run, so "best parameters" always compare losses of the same definition.
-    rollout_iterations: int = 100
-    rollout_lr: float = 5e-3
+    rollout_iterations: int = 120
+    rollout_lr: float = 4e-3
     rollout_weight: float = 2.0
     rollout_horizon: int = 20         # integration steps per shooting segment
     rollout_segments: int = 1024      # shooting segments per iteration (drawn along the demos)
@@ -59,12 +59,17 @@ class TrainSettings:
 
 PRESETS: dict[str, TrainSettings] = {
     # Tuned on LASA (protocol lasa-v1, all 30 shapes): 1000 full-batch velocity iterations at lr
-    # 1e-2 decaying ×0.99 every 4 iterations, then 100 iterations of velocity + 2 × rollout loss at
-    # lr 5e-3. Measured: mean SEA 131.5 mm², Vrmse 5.98 mm/s, DTWD 1.47 mm, convergence 1.0 on
-    # every shape, median 10.5 s of training per shape (one thread).
+    # 1e-2 decaying ×0.99 every 4 iterations, then 120 iterations of velocity + 2 × rollout loss at
+    # lr 4e-3 (the discrete model's cheaper rollout pays for the 20 extra). Measured: mean SEA
+    # 121.8 mm², Vrmse 5.91 mm/s, DTWD 1.34 mm, convergence 1.0 on every shape, median 8.9 s of
+    # training per shape (one thread, busy 2-core machine). The previous preset (100 rollout
+    # iterations at 5e-3, velocity_stride 4, unfused field): SEA 131.5, Vrmse 5.98, DTWD 1.47,
+    # median 10.5 s; 130 iterations here gave SEA 121.4 for ~8 % more time.
+    # The periodic model reads only the phase-1 fields (unchanged).
     "fast": TrainSettings(),
-    # 50 % more rollout iterations at a gentler rate: SEA 113.3, Vrmse 5.84, DTWD 1.26,
-    # convergence 1.0 on every shape, but ~16 s per shape.
+    # 50 % more rollout iterations than the old "fast" at a gentler rate: SEA 113.3, Vrmse 5.84,
+    # DTWD 1.26, convergence 1.0 on every shape, ~16 s per shape (measured before the cheaper
+    # rollout and the discrete model's velocity_stride 8; expect it faster now).
     "accurate": TrainSettings(rollout_iterations=150, rollout_lr=3e-3),
     # The paper's settings (Sec. IV): AdamW, lr 1e-5, decay 0.99 (read as lr ×0.99 every 20
     # iterations, see the module docstring), 2000 iterations, batch 64, velocity loss (eq. 3) only,
@@ -106,7 +111,8 @@ def optimise(params: Iterable[torch.nn.Parameter] | torch.nn.Module,
     parameters actually evaluated. A non-finite loss stops training (the best parameters are kept).
     """
     params = list(params.parameters()) if isinstance(params, torch.nn.Module) else list(params)
-    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+    # fused: one kernel for the whole update; the small models here are bound by per-op overhead
+    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay, fused=True)
     every = max(int(settings.lr_decay_every), 1)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: settings.lr_decay ** (k // every))
     best, best_state, since_best = math.inf, [p.detach().clone() for p in params], 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from learn.discrete import DiscreteConfig, DiscreteDS, DiscreteField, FitOptions, fit_discrete
+from learn.discrete import DiscreteConfig, DiscreteDS, DiscreteField, FitOptions, _rk4_step, fit_discrete
 from learn.train import TrainSettings, set_seed
 
 
@@ -68,6 +68,22 @@ def test_numpy_twin_equals_torch(dim):
     np.testing.assert_allclose(field.lyapunov_grad(z), g_torch.numpy(), rtol=1e-6, atol=1e-12)
     # one point (the serving path) gives the same as the batch
     np.testing.assert_allclose(field.velocity(z[:1]), v_torch[:1], rtol=1e-6, atol=1e-12)
+
+
+def test_training_rk4_step_with_shared_constants_matches_the_numpy_field():
+    """The rollout loss integrates with per-iteration constants (F(0), α, 2κρ²) and fused
+    multiply-adds; it must be the same RK4 of the same field the numpy twin serves."""
+    model = _random_model(2, 9, scale=1.0)
+    field = model.to_field()
+    z = _points(2, 50, 10).clip(-5, 5)
+    dt = np.linspace(0.01, 0.3, len(z))[:, None]
+    dtt = torch.tensor(dt)
+    got = _rk4_step(model, torch.tensor(z), dtt, 0.5 * dtt, dtt / 6, model.constants()).detach().numpy()
+    k1 = field.velocity(z)
+    k2 = field.velocity(z + 0.5 * dt * k1)
+    k3 = field.velocity(z + 0.5 * dt * k2)
+    k4 = field.velocity(z + dt * k3)
+    np.testing.assert_allclose(got, z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), rtol=1e-6, atol=1e-12)
 
 
 def test_from_arrays_round_trip_and_bad_arrays():
