@@ -79,7 +79,7 @@ def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/r
         for name in shapes:
             demos = load_lasa(name)
             motion = fit(demos, kind="discrete", settings=settings, seed=seed, progress=False, evaluate=False)
-            m = discrete_metrics(task_velocity(motion), demos.x, demos.t, motion.target, scale=scale, tol=1.0)
+            m = discrete_metrics(task_velocity(motion), demos.x, demos.t, motion.target_task, scale=scale, tol=1.0)
             rows[name] = {"sea": m.sea, "vrmse": m.vrmse, "dtwd": m.dtwd, "final_error": m.final_error,
                           "convergence": m.convergence,
                           "train_s": float(motion.metadata["fit"]["train_seconds"]),

@@ -71,13 +71,13 @@ def _data_box(motion: LearnedMotion) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = np.asarray(data["bbox_lo"], float), np.asarray(data["bbox_hi"], float)
         if lo.shape == (k,) and hi.shape == (k,):
             return lo, hi
-    return motion.target - motion.scale, motion.target + motion.scale
+    return motion.target_task - motion.scale, motion.target_task + motion.scale
 
 
 def _samples(motion: LearnedMotion, n: int, rng: np.random.Generator) -> np.ndarray:
     """Uniform samples (normalised) over the data box scaled 10× about its centre."""
     lo, hi = _data_box(motion)
-    lo, hi = (lo - motion.target) / motion.scale, (hi - motion.target) / motion.scale
+    lo, hi = (lo - motion.target_task) / motion.scale, (hi - motion.target_task) / motion.scale
     mid, half = 0.5 * (lo + hi), 0.5 * np.maximum(hi - lo, 1e-3)
     return mid + 10.0 * half * (2.0 * rng.random((n, len(lo))) - 1.0)
 
@@ -160,7 +160,7 @@ def _grid_row(motion: LearnedMotion, report: CheckReport) -> None:
     duration = float(data.get("duration_mean") or 5.0)
     dt = float(data.get("dt_mean") or duration / 1000)
     tol = one_mm(motion.metadata.get("units"), motion.scale)
-    conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target, tol=tol,
+    conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target_task, tol=tol,
                            horizon_factor=CHECK_HORIZON, max_steps=500)   # 2000 RK4 steps in all
     report.add("grid convergence", f"{100 * conv.fraction:.1f}% of {conv.starts}",
                f"100% within {tol:g} {motion.metadata.get('units') or ''}".rstrip(), conv.fraction == 1.0)

@@ -171,7 +171,7 @@ def fit(demos: Demos, kind: str | None = None, settings=None, seed: int | None =
         "software": {"package": "lfd-panda", "version": software_version()},
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    motion = LearnedMotion(kind=kind, field=field, target=origin, scale=scale, frame=frame, metadata={})
+    motion = LearnedMotion(kind=kind, field=field, target_task=origin, scale=scale, frame=frame, metadata={})
     if evaluate:
         meta["metrics"] = evaluate_fit(motion, demos)
     motion.metadata = _jsonable(meta)
@@ -183,7 +183,7 @@ def evaluate_fit(motion: LearnedMotion, demos: Demos) -> dict[str, Any]:
     f = task_velocity(motion)
     units = units_of(demos.meta)
     if motion.kind == "discrete":
-        m = discrete_metrics(f, demos.x, demos.t, motion.target, tol=one_mm(units, motion.scale))
+        m = discrete_metrics(f, demos.x, demos.t, motion.target_task, tol=one_mm(units, motion.scale))
         d = m.to_dict()
         d.pop("per_demo")
         d["tolerance"] = one_mm(units, motion.scale)
@@ -191,7 +191,7 @@ def evaluate_fit(motion: LearnedMotion, demos: Demos) -> dict[str, Any]:
     cycle, period = learned_cycle(motion)
     reference = np.asarray(demos.meta["reference_cycle"]) if "reference_cycle" in demos.meta else None
     ref = reference if reference is not None else demo_cycle(demos.x)
-    ref_period = float(demos.meta.get("period") or demo_period(demos.x, demos.t, motion.target))
+    ref_period = float(demos.meta.get("period") or demo_period(demos.x, demos.t, motion.target_task))
     m = periodic_metrics(f, cycle, period, ref, ref_period, reference_closed=reference is not None)
     return m.to_dict()
 
@@ -199,7 +199,7 @@ def evaluate_fit(motion: LearnedMotion, demos: Demos) -> dict[str, Any]:
 def learned_cycle(motion: LearnedMotion, n: int = 1000) -> tuple[np.ndarray, float]:
     """The learned limit cycle in task coordinates (n, k) and its period (s)."""
     z = np.asarray(motion.field.cycle(n), dtype=np.float64)
-    return motion.target + motion.scale * z, float(motion.field.period())
+    return motion.target_task + motion.scale * z, float(motion.field.period())
 
 
 __all__ = ["fit", "evaluate_fit", "learned_cycle", "resolve_settings", "task_frame", "one_mm", "software_version"]

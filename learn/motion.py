@@ -61,8 +61,8 @@ class TaskFrame:
 class LearnedMotion:
     kind: str                     # "discrete" | "periodic"
     field: Field
-    target: np.ndarray            # (k,) task-frame target (periodic: the normalisation centre)
-    scale: float                  # z = (x_task - target) / scale
+    target_task: np.ndarray       # (k,) task-frame target (periodic: the normalisation centre)
+    scale: float                  # z = (x_task - target_task) / scale
     frame: TaskFrame | None = None
     metadata: dict[str, Any] = dc_field(default_factory=dict)
 
@@ -72,8 +72,9 @@ class LearnedMotion:
         return int(self.frame.axes.shape[0]) if self.frame is not None else int(self.field.dim)
 
     @property
-    def target_world(self) -> np.ndarray:
-        return self.frame.to_world(self.target) if self.frame is not None else self.target
+    def target(self) -> np.ndarray:
+        """The target (periodic: the centre) in the coordinates ``velocity`` takes."""
+        return self.frame.to_world(self.target_task) if self.frame is not None else self.target_task
 
     def _batch(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
         x = np.asarray(x, dtype=np.float64)
@@ -87,7 +88,7 @@ class LearnedMotion:
         """Velocity at ``x`` (shape (d,) or (N, d)) in the demos' units per second."""
         x2, single = self._batch(x)
         xt = self.frame.to_task(x2) if self.frame is not None else x2
-        v = self.scale * self.field.velocity((xt - self.target) / self.scale)
+        v = self.scale * self.field.velocity((xt - self.target_task) / self.scale)
         if self.frame is not None:
             v = self.frame.velocity_to_world(x2, v)
         return v[0] if single else v
@@ -95,5 +96,5 @@ class LearnedMotion:
     def lyapunov(self, x: np.ndarray) -> np.ndarray:
         x2, single = self._batch(x)
         xt = self.frame.to_task(x2) if self.frame is not None else x2
-        V = self.field.lyapunov((xt - self.target) / self.scale)
+        V = self.field.lyapunov((xt - self.target_task) / self.scale)
         return V[0] if single else V

@@ -30,8 +30,8 @@ def _view_box(motion: LearnedMotion, demos: Demos | None) -> tuple[np.ndarray, n
         lo, hi = allx.min(axis=0), allx.max(axis=0)
     else:
         data = motion.metadata.get("data") or {}
-        lo = np.asarray(data.get("bbox_lo", motion.target - motion.scale), float)
-        hi = np.asarray(data.get("bbox_hi", motion.target + motion.scale), float)
+        lo = np.asarray(data.get("bbox_lo", motion.target_task - motion.scale), float)
+        hi = np.asarray(data.get("bbox_hi", motion.target_task + motion.scale), float)
     lo, hi = lo[:2], hi[:2]
     side = max(float((hi - lo).max()), 1e-9)
     mid = 0.5 * (lo + hi)
@@ -47,7 +47,7 @@ def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = N
     lo, hi = _view_box(motion, demos)
     gx, gy = np.linspace(lo[0], hi[0], GRID), np.linspace(lo[1], hi[1], GRID)
     X, Y = np.meshgrid(gx, gy)
-    P = np.tile(np.asarray(motion.target, dtype=np.float64), (X.size, 1))
+    P = np.tile(np.asarray(motion.target_task, dtype=np.float64), (X.size, 1))
     P[:, 0], P[:, 1] = X.ravel(), Y.ravel()
     with np.errstate(all="ignore"):
         V = f(P)
@@ -72,7 +72,7 @@ def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = N
     for i, xh in enumerate(reproductions or []):
         ax.plot(xh[:, 0], xh[:, 1], "-", color="red", lw=1.4, label="reproductions" if i == 0 else None)
     if motion.kind == "discrete":
-        ax.plot([motion.target[0]], [motion.target[1]], "o", color="white", ms=6, mec="black", label="target")
+        ax.plot([motion.target_task[0]], [motion.target_task[1]], "o", color="white", ms=6, mec="black", label="target")
     else:
         from learn.fit import learned_cycle
         cycle, _ = learned_cycle(motion)

@@ -70,7 +70,7 @@ def reproduce_all(velocity: VelocityFn, ts: list[np.ndarray], x0s: list[np.ndarr
 
 def task_velocity(motion) -> VelocityFn:
     """Velocity of a ``LearnedMotion`` in its task coordinates (the coordinates of ``Demos.x``)."""
-    field, target, scale = motion.field, np.asarray(motion.target, dtype=np.float64), float(motion.scale)
+    field, target, scale = motion.field, np.asarray(motion.target_task, dtype=np.float64), float(motion.scale)
     return lambda x: scale * field.velocity((np.asarray(x, dtype=np.float64) - target) / scale)
 
 

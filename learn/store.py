@@ -36,7 +36,7 @@ def save_model(path: str | Path, motion: LearnedMotion) -> None:
     """Write ``motion`` to ``path`` (atomically)."""
     meta = dict(motion.metadata)
     meta.update({"format": FORMAT, "schema": SCHEMA, "kind": motion.kind,
-                 "target": np.asarray(motion.target, dtype=np.float64).tolist(),
+                 "target": np.asarray(motion.target_task, dtype=np.float64).tolist(),
                  "scale": float(motion.scale), "architecture": motion.field.config,
                  "frame": (None if motion.frame is None else
                            {"origin": np.asarray(motion.frame.origin, dtype=np.float64).tolist(),
@@ -81,7 +81,7 @@ def load_model(path: str | Path) -> LearnedMotion:
     except (ValueError, TypeError, IndexError) as e:
         raise ModelFileError(f"{name}: {_line(e)}") from None
     metadata = {k: v for k, v in meta.items() if k not in ("format", "schema")}
-    return LearnedMotion(kind=kind, field=field, target=target, scale=scale, frame=frame, metadata=metadata)
+    return LearnedMotion(kind=kind, field=field, target_task=target, scale=scale, frame=frame, metadata=metadata)
 
 
 def _frame(spec: Any) -> TaskFrame | None:

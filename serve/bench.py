@@ -175,14 +175,14 @@ def _bench_model(tmp: Path) -> tuple[Path, np.ndarray]:
                  progress=False, evaluate=False)
     path = tmp / "bench_reach.lfd"
     save_model(path, motion)
-    return path, np.asarray(load_model(path).target_world)
+    return path, np.asarray(load_model(path).target)
 
 
 def _velocity_cost_us(model_path: Path) -> float:
     from learn import load_model
 
     m = load_model(model_path)
-    x = np.asarray(m.target_world) + 0.05
+    x = np.asarray(m.target) + 0.05
     m.velocity(x)
     t0 = time.perf_counter()
     for _ in range(2000):
@@ -254,7 +254,7 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
             model, target = _bench_model(tmp)
         else:
             from learn import load_model
-            model, target = settings.model, np.asarray(load_model(settings.model).target_world)
+            model, target = settings.model, np.asarray(load_model(settings.model).target)
         print(f"serve bench: floor (zenoh ping-pong, {settings.duration:g} s at {settings.rate:g} Hz) ...",
               file=sys.stderr)
         floor = _floor(settings, sizes, tmp)

@@ -113,7 +113,7 @@ def analyse(task: str, motion, tick_log: Path, stats: dict) -> ServedRun:
     if motion.kind == "periodic":
         dist = distance_to_polyline(x, world_cycle(motion))
     else:
-        dist = np.linalg.norm(x - np.asarray(motion.target_world), axis=1)
+        dist = np.linalg.norm(x - np.asarray(motion.target), axis=1)
     return ServedRun(task, motion.kind, t, x, push, np.asarray(motion.lyapunov(x)), dist, stats)
 
 
@@ -156,7 +156,7 @@ def plot(run: ServedRun, demos, motion, png: Path) -> Path:
         c = world_cycle(motion)
         ax[0].plot(c[:, 0], c[:, 1], "-", color="gold", lw=2, alpha=0.7, label="learned cycle")
     else:
-        tw = np.asarray(motion.target_world)
+        tw = np.asarray(motion.target)
         ax[0].plot(tw[0], tw[1], "k*", ms=12, label="target")
     ax[0].set(xlabel="x (m)", ylabel="y (m)", title=f"{run.task}: demos vs served path", aspect="equal")
     ax[0].legend(fontsize=7)

@@ -71,7 +71,7 @@ def load_servable(path: Path) -> Any:
     if model.dim != 3:
         raise PolicyError(f"{path}: model takes {model.dim}-D positions; serving needs 3-D world "
                           "positions (fit it with a task frame)")
-    probe = np.asarray(model.target_world, dtype=np.float64).reshape(-1)
+    probe = np.asarray(model.target, dtype=np.float64).reshape(-1)
     try:
         v = np.asarray(model.velocity(probe + 0.01))
     except Exception as e:
@@ -86,7 +86,7 @@ def model_summary(model: Any, path: Path | None) -> dict:
     return {
         "path": str(path) if path else None,
         "kind": getattr(model, "kind", None),
-        "target_world": [float(x) for x in np.asarray(model.target_world).reshape(-1)],
+        "target_world": [float(x) for x in np.asarray(model.target).reshape(-1)],
         "metadata": json.loads(json.dumps(meta, default=str)),
     }
 

@@ -31,7 +31,7 @@ class LinearField:
 def _motion(A, kind="discrete") -> LearnedMotion:
     md = {"units": "mm", "data": {"bbox_lo": [-10, -10], "bbox_hi": [10, 10], "duration_mean": 3.0,
                                   "dt_mean": 0.01, "speed_max": 10.0}}
-    return LearnedMotion(kind=kind, field=LinearField(A), target=np.zeros(2), scale=10.0, metadata=md)
+    return LearnedMotion(kind=kind, field=LinearField(A), target_task=np.zeros(2), scale=10.0, metadata=md)
 
 
 def test_linear_stable_field_passes():

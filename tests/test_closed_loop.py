@@ -82,7 +82,7 @@ def _pushes(t0s, duration, peak, directions):
 
 def test_point_to_point_returns_to_the_target_after_each_of_five_pushes(tmp_path, reach_model):
     path, motion = reach_model
-    target = np.asarray(motion.target_world)
+    target = np.asarray(motion.target)
     t0s = [1.5, 3.0, 4.5, 6.0, 7.5]
     pushes = _pushes(t0s, 0.25, 40.0, [[1, 0, 0.1], [0, 1, 0], [-1, -0.5, 0], [0.3, -1, -0.1], [-1, 1, 0.2]])
     stats, d = _closed_loop(tmp_path, path, pushes, 9.0, target + [-0.03, 0.03, 0.02], "cl-reach")

@@ -91,4 +91,6 @@ def test_learn_fit_reads_the_recording_and_learn_check_passes(lasa_run, tmp_path
     motion = load_model(model)
     assert motion.kind == "discrete" and motion.dim == 3         # served in world coordinates (metres)
     task = get_task("lasa:Angle")
-    assert np.linalg.norm(motion.target_world - task.target) < 0.005
+    assert np.linalg.norm(motion.target - task.target) < 0.005
+    assert motion.target.shape == (3,)                            # .target is where .velocity works: the world
+    assert np.allclose(motion.velocity(motion.target), 0.0, atol=1e-9)

@@ -47,7 +47,7 @@ def model_file(tmp_path_factory) -> Path:
 def _moved(model_file: Path, offset, out: Path) -> Path:
     """The same trained field with its target moved: a different motion, written atomically."""
     m = load_model(model_file)
-    m.target = m.target + np.asarray(offset)
+    m.target_task = m.target_task + np.asarray(offset)
     save_model(out, m)
     return out
 
