@@ -23,7 +23,6 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -45,6 +44,7 @@ from sim.messages import (
     schema_of,
     topic,
 )
+from sim.version import PACKAGE, package_version
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -63,10 +63,8 @@ class RecordingError(ValueError):
 
 
 def software_version() -> str:
-    try:
-        return f"lfd-panda {importlib_metadata.version('lfd-panda')}"
-    except importlib_metadata.PackageNotFoundError:  # running from a source tree without install
-        return "lfd-panda (not installed)"
+    version = package_version()
+    return f"{PACKAGE} {version}" if version else f"{PACKAGE} (not installed)"
 
 
 def standard_channels(keys: Keys = Keys()) -> dict[str, str]:

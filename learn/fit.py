@@ -18,7 +18,6 @@ import json
 import math
 import sys
 from dataclasses import replace
-from importlib import metadata as _md
 from typing import Any
 
 import numpy as np
@@ -27,16 +26,14 @@ from learn.data import KINDS, DemoError, Demos, validate
 from learn.metrics import demo_cycle, demo_period, discrete_metrics, periodic_metrics
 from learn.motion import LearnedMotion, TaskFrame
 from learn.rollout import task_velocity
+from sim.version import PACKAGE, package_version
 
 TARGET_SPREAD_WARN = 0.05     # warn when demo end points spread more than 5% of the scale
 _MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
 def software_version() -> str:
-    try:
-        return _md.version("lfd-panda")
-    except _md.PackageNotFoundError:
-        return "unknown"
+    return package_version() or "unknown"
 
 
 def units_of(demos_meta: dict[str, Any]) -> str | None:
@@ -168,7 +165,7 @@ def fit(demos: Demos, kind: str | None = None, settings=None, seed: int | None =
         "task": demos.meta.get("task"),
         "source": demos.source,
         "demos_meta": demos.meta,
-        "software": {"package": "lfd-panda", "version": software_version()},
+        "software": {"package": PACKAGE, "version": software_version()},
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     motion = LearnedMotion(kind=kind, field=field, target_task=origin, scale=scale, frame=frame, metadata={})
