@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from collect.mcap_io import RecordingError
+from sim.errors import first_line
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     except (RecordingError, ValueError, OSError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
-        msg = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+        msg = first_line(e)
         print(f"collect {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

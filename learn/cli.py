@@ -19,6 +19,7 @@ from pathlib import Path
 
 from learn.data import DemoError
 from learn.modelfile import ModelFileError
+from sim.errors import first_line
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 # the names of learn.train.PRESETS, spelled here so that parsing arguments does not import torch
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return args.run(args)
     except errors as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        msg = first_line(e)
         if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
             msg = f"{e.filename}: {e.strerror or msg}"
         print(f"learn: error: {msg}", file=sys.stderr)

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from sim.errors import first_line
+
 KINDS = ("discrete", "periodic")
 LASA_PREFIX = "lasa:"
 CYCLE_PREFIX = "cycle:"
@@ -164,7 +166,7 @@ def load_npz(path: str | Path) -> Demos:
     except IsADirectoryError:
         raise DemoError(f"{src}: is a directory, not a demo file") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise DemoError(f"{src}: not a readable .npz demo file ({_short(e)})") from None
+        raise DemoError(f"{src}: not a readable .npz demo file ({first_line(e, 120)})") from None
     idx = sorted(int(k[2:]) for k in files if k.startswith("x_") and k[2:].isdigit())
     if not idx:
         raise DemoError(f"{src}: no demonstrations (expected arrays x_0, t_0, x_1, t_1, ...)")
@@ -216,10 +218,6 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def _short(e: BaseException) -> str:
-    return str(e).splitlines()[0][:120] if str(e) else type(e).__name__
-
-
 # ---------------------------------------------------------------- MCAP
 def load_mcap(path: str | Path) -> Demos:
     """Complete episodes of a ``collect record`` file, positions in the task frame (``collect.export``).
@@ -236,7 +234,7 @@ def load_mcap(path: str | Path) -> Demos:
     try:
         rec = read_recording_demos(path)
     except RecordingError as e:
-        raise DemoError(_short(e)) from None
+        raise DemoError(first_line(e, 120)) from None
     demos = Demos(x=list(rec.x), t=list(rec.t), source=rec.source or src, kind=rec.kind or None,
                   meta=dict(rec.meta))
     return validate(demos)

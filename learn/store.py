@@ -17,6 +17,7 @@ import numpy as np
 from learn import modelfile
 from learn.modelfile import ModelFileError
 from learn.motion import LearnedMotion, TaskFrame
+from sim.errors import first_line
 
 FORMAT = "lfd-motion"
 SCHEMA = 1
@@ -67,7 +68,7 @@ def load_model(path: str | Path) -> LearnedMotion:
     except KeyError as e:
         raise ModelFileError(f"{name}: missing {e.args[0]!r} in the model") from None
     except (ValueError, TypeError, IndexError) as e:
-        raise ModelFileError(f"{name}: {_line(e)}") from None
+        raise ModelFileError(f"{name}: {first_line(e)}") from None
     if target.shape != (field.dim,):
         raise ModelFileError(f"{name}: target has shape {target.shape}, the field has dimension {field.dim}")
     if not (np.isfinite(target).all() and np.isfinite(scale) and scale > 0):
@@ -79,7 +80,7 @@ def load_model(path: str | Path) -> LearnedMotion:
         if np.shape(v) != (1, field.dim) or not np.isfinite(v).all():
             raise ValueError("the field evaluates to a wrong shape or non-finite velocity")
     except (ValueError, TypeError, IndexError) as e:
-        raise ModelFileError(f"{name}: {_line(e)}") from None
+        raise ModelFileError(f"{name}: {first_line(e)}") from None
     metadata = {k: v for k, v in meta.items() if k not in ("format", "schema")}
     return LearnedMotion(kind=kind, field=field, target_task=target, scale=scale, frame=frame, metadata=metadata)
 
@@ -92,11 +93,6 @@ def _frame(spec: Any) -> TaskFrame | None:
     if origin.ndim != 1 or axes.ndim != 2 or axes.shape[0] != origin.shape[0]:
         raise ValueError(f"frame origin {origin.shape} and axes {axes.T.shape} do not fit together")
     return TaskFrame(origin=origin, axes=axes, normal_gain=float(spec.get("normal_gain", 5.0)))
-
-
-def _line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return text[0] if text else type(e).__name__
 
 
 __all__ = ["FORMAT", "SCHEMA", "save_model", "load_model", "ModelFileError"]
