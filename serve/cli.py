@@ -17,6 +17,7 @@ import threading
 from pathlib import Path
 
 from serve.limits import VelocityLimits
+from sim.errors import first_line
 from sim.messages import DEFAULT_ROBOT
 from sim.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except (TransportError, ValueError, OSError) as e:
-        print(f"serve: error: {e}", file=sys.stderr)
+        print(f"serve: error: {first_line(e)}", file=sys.stderr)
         return 2
 
 
@@ -79,7 +80,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         try:
             run(settings, lambda: open_session(opts), stop)
         except PolicyError as e:
-            print(f"serve: error: {e}", file=sys.stderr)
+            print(f"serve: error: {first_line(e)}", file=sys.stderr)
             return 2
         return 0
     if args.command == "router":
@@ -94,7 +95,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             try:
                 print(json.dumps(query_info(session, args.robot, args.timeout), indent=2))
             except TimeoutError as e:
-                print(f"serve: error: {e}", file=sys.stderr)
+                print(f"serve: error: {first_line(e)}", file=sys.stderr)
                 return 1
         return 0
     if args.command == "bench":

@@ -15,6 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
+from sim.errors import first_line
 from sim.messages import DEFAULT_ROBOT
 from sim.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stats = run_node(settings, lambda: open_session(opts), stop)
     except (TransportError, ValueError, OSError, KeyError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else first_line(e)
         print(f"sim: error: {msg}", file=sys.stderr)
         return 2
     summary = {k: stats[k] for k in ("ticks", "commands", "malformed", "late", "lost", "timeouts", "holds",
