@@ -198,6 +198,21 @@ def _answers_while(robot, x, seconds: float, start_seq: int):
     return out, seq
 
 
+def _answers_until(robot, x, done, start_seq: int, after: float = 0.3, timeout: float = 15.0):
+    """Publish states until ``done()`` holds, then ``after`` s more; every one must be answered.
+
+    Waits for the event, not for a fixed time: a loaded machine loads the new model later."""
+    out, seq, deadline, t_done = [], start_seq, time.monotonic() + timeout, None
+    while True:
+        out.append(robot.ask(_state(seq, x, t=seq * 1e-3), timeout=1.0))
+        seq += 1
+        now = time.monotonic()
+        if t_done is None and done():
+            t_done = now
+        if (t_done is not None and now - t_done >= after) or now > deadline:
+            return out, seq                 # past the deadline the asserts say what did not happen
+
+
 def test_model_file_swap_and_put_change_the_motion_without_missing_a_state(loop, model_file, tmp_path):
     node, robot, served = loop
     x = TARGET.copy()                                   # at the first target: no motion
@@ -205,20 +220,20 @@ def test_model_file_swap_and_put_change_the_motion_without_missing_a_state(loop,
     assert np.linalg.norm(before[-1].linear) < 0.02
     # 1) the served file is replaced on disk (atomically, as save_model does): target 10 cm along +y
     _moved(model_file, [0.0, 0.1, 0.0], served)
-    swapped, seq = _answers_while(robot, x, 1.0, seq)
+    swapped, seq = _answers_until(robot, x, lambda: node.stats.model_swaps >= 1, seq)
     assert node.info()["model_swaps"] == 1
     assert swapped[-1].linear[1] > 0.05                # now it moves towards +y
     # 2) a put on <robot>/policy/model names another file: target 10 cm along -x
     other = _moved(model_file, [-0.1, 0.0, 0.0], tmp_path / "other.lfd")
     robot.session.put(KEYS.policy_model, str(other).encode())
-    put, seq = _answers_while(robot, x, 1.0, seq)
+    put, seq = _answers_until(robot, x, lambda: node.stats.model_swaps >= 2, seq)
     assert node.info()["model_swaps"] == 2
     assert put[-1].linear[0] < -0.05
     # 3) a bad path keeps the current model
     robot.session.put(KEYS.policy_model, str(tmp_path / "missing.lfd").encode())
     (tmp_path / "junk.lfd").write_bytes(b"not a model")
     robot.session.put(KEYS.policy_model, str(tmp_path / "junk.lfd").encode())
-    kept, seq = _answers_while(robot, x, 0.4, seq)
+    kept, seq = _answers_until(robot, x, lambda: node.stats.model_errors >= 2, seq)
     info = node.info()
     assert info["model_errors"] == 2 and info["model_swaps"] == 2
     assert kept[-1].linear[0] < -0.05
