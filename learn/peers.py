@@ -21,14 +21,20 @@ symmetric part), Σ_k by Cholesky factors; initialised by EM on (x, ẋ) and opt
 the mean squared velocity error. Globally asymptotically stable with V = |x|².
 
 **CLF-DM** (Khansari-Zadeh & Billard, "Learning control Lyapunov function to ensure stability of
-dynamical system-based robot reaching motions", RAS 2014): an unconstrained GMR f̂ on (x, ẋ), a
-WSAQF Lyapunov function learned from the demos::
+dynamical system-based robot reaching motions", RAS 2014), in the demos' own units (LASA: mm) with
+the target at the origin, as the authors' code runs it: an unconstrained GMR f̂ on (x, ẋ) (K = 10,
+EM), a WSAQF control Lyapunov function learned from the demos::
 
-    V(x) = xᵀP₀x + Σ_l β_l(x) (xᵀ P_l (x − μ_l))²,   β_l = [xᵀ P_l (x − μ_l) ≥ 0],  P_l ≻ 0
+    V(x) = π₀ xᵀP₀x + Σ_{l=1..L} π_l [xᵀ P_l (x − μ_l)]₊²      (L = 2, π on the simplex)
+    P_l = S_l + skew,  eig(S_l) ≥ 0.1,  tr S_l = 1              (the constraints, by construction)
 
-by minimising ``Σ ((1 + w)/2 sign(ψ) ψ² + (1 − w)/2 ψ²)``, ``ψ = ∇V·ẋ / (|∇V||ẋ|)`` (w = 1e-4), and
-the online correction (f̂ shifted so that f̂(x*) = 0, which a GMR does not give by itself) ``ẋ = f̂ + u``, ``u = −(∇V·f̂ + ρ(x)) ∇V/|∇V|²`` where ``∇V·f̂ + ρ(x) > 0``,
-``ρ(x) = ρ₀ (1 − exp(−κ₀|x|²))``.
+by minimising ``J = Σ_{V̇>0} ψ² − w Σ_{V̇<0} ψ²``, ``ψ = ∇V·ẋ / (|∇V||ẋ| + w)`` (w = 1e-4; L-BFGS,
+best of three seeded starts), and the online correction (the GMR is not shifted: f̂(0) ≠ 0)::
+
+    ẋ = f̂ + u,   u = −(∇V·f̂ + ρ) ∇V/|∇V|²  where ∇V·f̂ + ρ ≥ 0, else 0
+    ρ(x) = ρ₀ (1 − exp(−κ₀|x|²)) |∇V|,   ρ₀ = 1 mm/s, κ₀ = 0.1 mm⁻²
+
+so V̇ ≤ −ρ: the speed along −∇V is at least ρ₀(1 − e^(−κ₀|x|²)).
 """
 
 from __future__ import annotations
@@ -148,60 +154,100 @@ def fit_seds(X: np.ndarray, Y: np.ndarray, K: int = 5, seed: int = 0, iterations
 # ---------------------------------------------------------------- CLF-DM
 
 
-def fit_clfdm(X: np.ndarray, Y: np.ndarray, K: int = 5, L: int = 3, seed: int = 0, rho0: float = 1.0,
-              kappa0: float = 1.0, w: float = 1e-4):
-    """CLF-DM: GMR regression + WSAQF control Lyapunov function + online correction. Returns f(x)."""
+@dataclass
+class WSAQF:
+    """V(x) = π₀ xᵀP₀x + Σ_l π_l [xᵀP_l(x − μ_l)]₊² (μ₀ = 0): the CLF-DM Lyapunov candidate."""
+    pi: np.ndarray      # (L+1,)
+    mu: np.ndarray      # (L+1, d), mu[0] = 0
+    P: np.ndarray       # (L+1, d, d)
+
+    def value_grad(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.atleast_2d(x)
+        P0 = self.P[0]
+        V = self.pi[0] * ((x @ P0) * x).sum(1)
+        g = self.pi[0] * x @ (P0 + P0.T).T
+        for pi, mu, P in zip(self.pi[1:], self.mu[1:], self.P[1:]):
+            a = np.maximum(((x @ P) * (x - mu)).sum(1), 0.0)
+            V = V + pi * a * a
+            g = g + (2 * pi * a)[:, None] * ((x - mu) @ P.T + x @ P)
+        return V, g
+
+
+def _wsaqf_from(theta, d: int, L: int, eig_min: float = 0.1):
+    """Unconstrained θ → (π, μ, P) satisfying the WSAQF constraints exactly (torch)."""
     import torch
 
+    sizes = [L + 1, L * d, (L + 1) * d * d, (L + 1) * d * d]
+    logpi, mu, M, K = torch.split(theta, sizes)
+    M, K = M.reshape(L + 1, d, d), K.reshape(L + 1, d, d)
+    eye = torch.eye(d, dtype=theta.dtype)
+    MM = M @ M.transpose(1, 2) + 1e-9 * eye
+    S = eig_min * eye + (1 - eig_min * d) * MM / torch.diagonal(MM, dim1=1, dim2=2).sum(1)[:, None, None]
+    return (torch.softmax(logpi, 0), torch.cat([torch.zeros(1, d, dtype=theta.dtype), mu.reshape(L, d)]),
+            S + (K - K.transpose(1, 2)))
+
+
+def fit_wsaqf(X: np.ndarray, Y: np.ndarray, L: int = 2, seed: int = 0, w: float = 1e-4, starts: int = 3,
+              iterations: int = 500) -> list[WSAQF]:
+    """WSAQFs minimising CLF-DM's cost J on samples X → velocities Y, one per start (L-BFGS)."""
+    import torch
+    from scipy.optimize import minimize
+
     d = X.shape[1]
-    g = gmr(fit_gmm(np.hstack([X, Y]), K, seed), d)
-    v0 = g(np.zeros((1, d)))
-    fhat = lambda x: g(x) - v0            # noqa: E731  ẋ(x*) = 0 (a GMR does not vanish there by itself)
-    rng = np.random.default_rng(seed)
     f64 = torch.float64
     Xt, Yt = torch.tensor(X, dtype=f64), torch.tensor(Y, dtype=f64)
-    p = {"L0": torch.tensor(np.eye(d), dtype=f64),
-         "L": torch.tensor(np.stack([np.eye(d) * 0.3] * L), dtype=f64),
-         "mu": torch.tensor(X[rng.choice(len(X), L, replace=False)], dtype=f64)}
-    for v in p.values():
-        v.requires_grad_(True)
+    speed = Yt.norm(dim=1)
+    rng = np.random.default_rng(seed)
 
-    def grad_V(x, q):
-        L0 = torch.tril(q["L0"])
-        P0 = L0 @ L0.T
-        Ls = torch.tril(q["L"])
-        P = Ls @ Ls.transpose(1, 2)
-        g = 2 * x @ P0
-        a = torch.einsum("ni,lij,nlj->nl", x, P, x[:, None] - q["mu"][None])            # xᵀ P_l (x − μ_l)
-        da = torch.einsum("lij,nlj->nli", P, x[:, None] - q["mu"][None]) + torch.einsum("ni,lij->nlj", x, P)
-        return g + (2 * torch.relu(a)[..., None] * da).sum(1)
+    def objective(th: np.ndarray) -> tuple[float, np.ndarray]:
+        t = torch.tensor(th, dtype=f64, requires_grad=True)
+        pi, mu, P = _wsaqf_from(t, d, L)
+        g = pi[0] * Xt @ (P[0] + P[0].T).T
+        for l in range(1, L + 1):
+            a = torch.relu(((Xt @ P[l]) * (Xt - mu[l])).sum(1))
+            g = g + (2 * pi[l] * a)[:, None] * ((Xt - mu[l]) @ P[l].T + Xt @ P[l])
+        vdot = (g * Yt).sum(1)
+        psi = vdot / (g.norm(dim=1) * speed + w)
+        J = torch.where(vdot > 0, psi ** 2, -w * psi ** 2).sum()
+        J.backward()
+        return float(J.detach()), t.grad.numpy().copy()
 
-    yn = Yt / (Yt.norm(dim=1, keepdim=True) + 1e-12)
-    opt = torch.optim.LBFGS(list(p.values()), max_iter=300, line_search_fn="strong_wolfe")
+    out = []
+    for r in range(starts):       # the authors' start (π uniform, μ = 0, P = I), then random ones
+        th0 = np.concatenate([np.zeros(L + 1), (rng.normal(size=(L, d)) * X.std(0) * (r > 0)).ravel(),
+                              (np.eye(d) + 0.3 * (r > 0) * rng.normal(size=(L + 1, d, d))).ravel(),
+                              np.zeros((L + 1) * d * d)])
+        res = minimize(objective, th0, jac=True, method="L-BFGS-B", options={"maxiter": iterations})
+        out.append(WSAQF(*(v.numpy() for v in _wsaqf_from(torch.tensor(res.x, dtype=f64), d, L))))
+    return out
 
-    def closure():
-        opt.zero_grad()
-        g = grad_V(Xt, p)
-        psi = (g * yn).sum(1) / (g.norm(dim=1) + 1e-12)
-        loss = ((1 + w) / 2 * torch.sign(psi) * psi ** 2 + (1 - w) / 2 * psi ** 2).mean()
-        loss.backward()
-        return loss
-    opt.step(closure)
-    q = {k: v.detach() for k, v in p.items()}
-    # V's scale is free (ψ is scale-invariant): fix λmax(P₀) = 1 so that ρ sets a rate, not a unit
-    L0 = torch.tril(q["L0"])
-    c = float(torch.linalg.eigvalsh(L0 @ L0.T).max())
-    q["L0"], q["L"] = q["L0"] / math.sqrt(c), q["L"] / c ** 0.25
 
-    def f(x: np.ndarray) -> np.ndarray:
+@dataclass
+class CLFDM:
+    """ẋ = f̂(x) + u(x): the GMR corrected by the learned control Lyapunov function (module doc)."""
+    fhat: object
+    V: WSAQF
+    rho0: float = 1.0
+    kappa0: float = 0.1
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.atleast_2d(x)
-        v = fhat(x)
-        g = grad_V(torch.tensor(x, dtype=f64), q).numpy()
-        rho = rho0 * (1 - np.exp(-kappa0 * (x * x).sum(1)))
-        c = (g * v).sum(1) + rho
-        gg = (g * g).sum(1) + 1e-300
-        return v - (np.where(c > 0, c, 0.0) / gg)[:, None] * g
-    return f
+        v = self.fhat(x)
+        g = self.V.value_grad(x)[1]
+        gg = (g * g).sum(1)
+        c = (g * v).sum(1) + self.rho0 * (1 - np.exp(-self.kappa0 * (x * x).sum(1))) * np.sqrt(gg)
+        return v - (np.where(c >= 0, c, 0.0) / (gg + 1e-300))[:, None] * g
+
+
+def fit_clfdm(X: np.ndarray, Y: np.ndarray, K: int = 10, L: int = 2, seed: int = 0, rho0: float = 1.0,
+              kappa0: float = 0.1, starts: int = 3, score=None) -> CLFDM:
+    """CLF-DM on samples X (N, d) → velocities Y, target at the origin, in the units ρ₀ and κ₀ are for.
+
+    ``score(field) → float``: of the WSAQFs from ``starts`` starts, keep the one whose corrected field
+    scores lowest (the benchmark passes the training reproductions' error); default the lowest J."""
+    fhat = gmr(fit_gmm(np.hstack([X, Y]), K, seed), X.shape[1])
+    fields = [CLFDM(fhat, V, rho0, kappa0) for V in fit_wsaqf(X, Y, L, seed, starts=starts if score else 1)]
+    return min(fields, key=score) if score else fields[0]
 
 
 # ---------------------------------------------------------------- DMP (movement_primitives)
@@ -261,7 +307,8 @@ PEER_NAMES = ("DMP", "CLF-DM", "SEDS")
 
 def score_peer(name: str, demos, train: list[int], test: list[int], seed: int = 0, stride: int = 4) -> dict:
     """Fit peer ``name`` on demos ``train`` of a LASA shape and score demos ``test`` (raw mm)."""
-    from learn.metrics import dtwd, grid_convergence, grid_starts, bbox, swept_error_area, discrete_metrics
+    from learn.metrics import dtwd, grid_starts, bbox, swept_error_area, discrete_metrics
+    from learn.rollout import reproduce_all
 
     ends = np.stack([demos.x[i][-1] for i in train])
     origin = ends.mean(0)
@@ -288,11 +335,22 @@ def score_peer(name: str, demos, train: list[int], test: list[int], seed: int = 
                 "convergence": conv}
     X = np.concatenate([z[::stride] for z in zs])
     Y = np.concatenate([np.gradient(z, t, axis=0)[::stride] for z, t in zip(zs, ts)])
-    fit_fn = fit_seds if name == "SEDS" else fit_clfdm
-    f = fit_fn(X, Y, seed=seed)
-    vel = lambda x: scale * f((np.asarray(x) - origin) / scale)   # noqa: E731
+    if name == "SEDS":
+        f = fit_seds(X, Y, seed=seed)
+        vel = lambda x: scale * f((np.asarray(x) - origin) / scale)   # noqa: E731
+    else:       # CLF-DM in the demos' units (mm): its constants ρ₀, κ₀ are physical
+        train_x, train_t = [demos.x[i] - origin for i in train], [demos.t[i] for i in train]
+
+        def reproduction_error(f) -> float:
+            sub = [np.r_[np.arange(0, len(t), 8), len(t) - 1] for t in train_t]
+            with np.errstate(all="ignore"):
+                rep = reproduce_all(f, [t[i] for t, i in zip(train_t, sub)], [x[0] for x in train_x])
+            err = float(np.mean([((r - x[i]) ** 2).sum(1).mean() for r, x, i in zip(rep, train_x, sub)]))
+            return err if math.isfinite(err) else math.inf
+        f = fit_clfdm(scale * X, scale * Y, seed=seed, score=reproduction_error)
+        vel = lambda x: f(np.asarray(x) - origin)   # noqa: E731
     m = discrete_metrics(vel, xs_test, ts_test, origin)
     return {"sea": m.sea, "vrmse": m.vrmse, "dtwd": m.dtwd, "convergence": m.convergence}
 
 
-__all__ = ["GMM", "fit_gmm", "gmr", "fit_seds", "fit_clfdm", "DMPPeer", "fit_dmp", "PEER_NAMES", "score_peer"]
+__all__ = ["GMM", "fit_gmm", "gmr", "fit_seds", "WSAQF", "fit_wsaqf", "CLFDM", "fit_clfdm", "DMPPeer", "fit_dmp", "PEER_NAMES", "score_peer"]

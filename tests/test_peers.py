@@ -39,14 +39,18 @@ def test_seds_is_globally_stable_and_fits():
     assert err < 0.5
 
 
-def test_clfdm_correction_makes_its_lyapunov_function_decrease():
+def test_clfdm_lyapunov_function_is_learned_and_the_correction_enforces_its_decrease():
     pytest.importorskip("torch")
     X, Y = _arcs()
+    X, Y = 40 * X, 40 * Y                                    # mm, the units of CLF-DM's ρ₀ and κ₀
     f = fit_clfdm(X, Y, K=3, L=2)
-    x = np.random.default_rng(2).uniform(-1.5, 1.5, (30, 2))
-    for _ in range(400):                                     # Euler 10 s: every start moves inwards
-        x = x + 0.025 * f(x)
-    assert np.linalg.norm(x, axis=1).max() < 0.5
+    V, g = f.V.value_grad(X)
+    assert np.mean((g * Y).sum(1) > 0) < 0.05                # the demos descend the learned V
+    assert (V[np.linalg.norm(X, axis=1) > 1] > 0).all()
+    x = np.random.default_rng(2).uniform(-60, 60, (2000, 2))
+    g = f.V.value_grad(x)[1]
+    rho = f.rho0 * (1 - np.exp(-f.kappa0 * (x * x).sum(1))) * np.linalg.norm(g, axis=1)
+    assert ((g * f(x)).sum(1) <= -rho + 1e-9 * (1 + rho)).all()   # V̇ ≤ −ρ everywhere
 
 
 def test_compare_with_peers_counts_shapes_won():
