@@ -124,6 +124,19 @@ def run_suites(suites: list[Suite], out_dir: Path) -> tuple[list[str], bool]:
     return sections, ok
 
 
+def _previous_sections(readme: Path) -> dict[str, str]:
+    """The ``## <suite name> (N s)`` sections of an earlier README, by suite name, so that a run of
+    ``--only`` some suites keeps the others' results."""
+    if not readme.exists():
+        return {}
+    found = {}
+    for part in readme.read_text().split("\n## ")[1:]:
+        for suite in SUITES:
+            if part.startswith(suite.name + " (") or part.startswith(suite.name + "\n"):
+                found[suite.name] = "## " + part.strip()
+    return found
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(OUT_DIR))
@@ -137,10 +150,15 @@ def main(argv: list[str] | None = None) -> int:
         pass
     suites = [s for s in SUITES if not a.only or any(o.lower() in s.name.lower() for o in a.only)]
     out = Path(a.out)
+    kept = _previous_sections(out / "README.md") if a.only else {}
     sections, ok = run_suites(suites, out)
-    readme = ("# Benchmark results\n\nMade by `make bench` (`python -m bench.run`) on "
-              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; every figure is in the suite's JSON "
-              "beside this file.\n\n" + "\n\n".join(sections) + "\n")
+    fresh = dict(zip((s.name for s in suites), sections))
+    ordered = [fresh.get(s.name) or kept.get(s.name) for s in SUITES]
+    stamp = time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())
+    note = f" (this run: {', '.join(fresh)}; the other sections are from the previous run)" if a.only else ""
+    readme = (f"# Benchmark results\n\nMade by `make bench` (`python -m bench.run`) on {stamp}{note}; "
+              "every figure is in the suite's JSON beside this file.\n\n"
+              + "\n\n".join(s for s in ordered if s) + "\n")
     (out / "README.md").write_text(readme)
     print(f"bench: wrote {out / 'README.md'}", file=sys.stderr)
     return 0 if ok else 1

@@ -44,3 +44,15 @@ def test_held_out_split_scores_only_the_other_demos(tmp_path):
     assert data["train_demos"] == [0, 1, 2, 3] and data["split"] == "train 0,1,2,3"
     assert r["shapes"]["Line"]["convergence"] == 1.0
     assert "trained on demos 0,1,2,3, scored on the others" in (tmp_path / "lasa_heldout.md").read_text()
+
+
+def test_only_some_suites_keeps_the_other_sections_of_the_readme(tmp_path):
+    from bench.run import SUITES, main
+
+    other = SUITES[0].name
+    (tmp_path / "README.md").write_text(f"# Benchmark results\n\nold\n\n## {other} (12 s)\n\nthe old table\n")
+    assert main(["--out", str(tmp_path), "--only", "collect"]) == 0
+    readme = (tmp_path / "README.md").read_text()
+    assert f"## {other} (12 s)\n\nthe old table" in readme
+    assert "## collect: recording (" in readme and "| " in readme.split("## collect: recording")[1]
+    assert readme.index(f"## {other}") < readme.index("## collect: recording")
