@@ -18,11 +18,14 @@ import math
 import random
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
 
 from sim.progress import Progress
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass
