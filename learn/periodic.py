@@ -39,6 +39,16 @@ yet 1-3 random starts in 100 still stall there within 8 periods (paper: 3 of 4 s
 3-D one), and both cost 2-4× per query. Training with the switch in the loop (ς given)
 differentiates through J (autograd): about 6× slower per step.
 
+Loops that are not star-shaped about any point (``warp_layers`` L > 0): g = g★∘Φ with g★ the g above
+and Φ(y) = Φ̃(y) − Φ̃(0) a diffeomorphism of the plane: L coupling layers, layer l acting in the frame
+turned by l·π/L as (a, b) → (a, b·e^{s(a)} + t(a)), |s| ≤ smax, s and t tanh networks of a. Each
+layer is exactly invertible with det J = e^{s} > 0, so ∇g = Jᵀ∇g★(Φ(y)) vanishes only where
+∇g★ does: the same guarantee holds in Φ's image — the level set g = δ (the curve Φ⁻¹(r = ρ(θ))) is
+the cycle and attracts every start but one, the point c0 = Φ⁻¹(0), the only other invariant set
+(an unstable equilibrium). The fit keeps Φ near-conformal off the data (see ``fit_periodic``); that
+is a property of the trained Φ, not part of the guarantee. The contraction correction needs the
+Hessian of g and is not offered with Φ.
+
 Extra dims k ≥ 2 are functions of the plane, h_k(y) (a tanh MLP each)::
 
     ż_k = ∇h_k·ż01 − γ (z_k − h_k),   V_total = ½(g − δ)² + ½ Σ_k (z_k − h_k)²,   V̇_total ≤ 0.
@@ -174,6 +184,13 @@ class PeriodicDS(torch.nn.Module):
             J = R.T @ Jl @ R @ J
             xs = torch.stack([a, b * es + st[:, 1]], 1) @ R
         return xs[:-1] - xs[-1:], J[:-1]
+
+    def warp_distortion(self, y: torch.Tensor) -> torch.Tensor:
+        """mean(|J|²_F / (2 det J) − 1) = mean((κ + 1/κ)/2 − 1), κ Φ's condition number: 0 iff Φ is
+        conformal at every point of ``y``; what keeps Φ from squeezing space off the data."""
+        J = self.warp(y)[1]
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        return ((J * J).sum((1, 2)) / (2 * det) - 1).mean()
 
     # -- pieces
     def log_radius(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -565,7 +582,8 @@ def _cycle_parts(z: list[np.ndarray], c0: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettings,
                  progress: bool = True, config: PeriodicConfig | None = None,
-                 max_samples: int = 4000, warp_layers: int = 8) -> tuple[PeriodicField, dict]:
+                 max_samples: int = 4000, warp_layers: int = 8,
+                 distortion: float = 0.05) -> tuple[PeriodicField, dict]:
     """Fit a :class:`PeriodicDS` to demos in normalised coordinates ``z`` (list of (T_i, d)), times ``t``.
 
     1. centre, direction and the demos' on-cycle part (after each demo's first revolution);
@@ -573,6 +591,9 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettin
        Demos that are not star-shaped about their mean get ``warp_layers`` coupling layers instead:
        c0 inside the loop, Φ fitted to map the on-cycle samples onto a circle by arclength phase
        (``_fit_warp``), the log-radius fitted in Φ's coordinates;
+       (warped only) both this pre-fit and step 3 add ``distortion`` × Φ's mean distortion
+       (``PeriodicDS.warp_distortion``) on a grid over the samples' box doubled: unheld by samples, Φ
+       would squeeze space there (condition numbers in the hundreds), and the flow is stiff there;
     3. AdamW on  mean|ż − v|²/mean|v|²  (eq. 3, v by finite differences)  +  mean(½ log g)² on the
        on-cycle samples (keeps them on g = δ while f and b learn speed and convergence).
     A full-batch step (``settings.batch`` None) uses at most ``max_samples`` evenly strided samples:
@@ -617,7 +638,8 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettin
         y_on, on_mask = _cycle_parts(z, c0)
         Y = Z[:, :2] - c0
         warp_model = PeriodicDS(cfg).double()
-        direction = _fit_warp(warp_model, z, c0, y_on, progress)
+        box = _box_points(Z[:, :2], c0)
+        direction = _fit_warp(warp_model, z, c0, y_on, progress, box, distortion)
         with torch.no_grad():
             coef = _fit_log_radius(warp_model.warp(torch.tensor(y_on))[0].numpy(), cfg.harmonics)
     else:
@@ -659,6 +681,7 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettin
     stride = max(1, int(math.ceil(len(Z) / max_samples))) if not settings.batch else 1
     Zt, Vt = torch.tensor(Z[::stride]), torch.tensor(Vel[::stride])
     Yon = torch.tensor(y_on)
+    Box = torch.tensor(box) if warp else None
     v_scale = float((Vel ** 2).sum(1).mean())
     n = len(Zt)
     gen = torch.Generator().manual_seed(settings.seed)
@@ -676,6 +699,8 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings: TrainSettin
         vel = ((model(zb) - vb) ** 2).sum(1).mean() / v_scale
         cyc = (0.5 * torch.log(model.g(Yon))).pow(2).mean()
         loss = vel + 10.0 * cyc
+        if warp:
+            loss = loss + distortion * model.warp_distortion(Box)
         if d > 2:          # the extra dims' surfaces fitted to the demos' positions
             yb = zb[:, :2] - torch.tensor(cfg.centre, dtype=zb.dtype)
             loss = loss + ((model.surface(yb) - zb[:, 2:]) ** 2).mean() / z_var
@@ -716,11 +741,24 @@ def _star_shaped(z: list[np.ndarray], c0: np.ndarray, back: float = 0.1, stride:
     return float(np.mean(fractions)) <= back
 
 
+
+
+def _box_points(xy: np.ndarray, c0: np.ndarray, n: int = 20) -> np.ndarray:
+    """An n × n grid over the samples' bounding box doubled in width about its middle, relative to c0:
+    where starts come from, and where Φ is not held by any sample."""
+    lo, hi = xy.min(0), xy.max(0)
+    mid, half = 0.5 * (lo + hi), hi - lo
+    u = np.linspace(-1.0, 1.0, n)
+    gx, gy = np.meshgrid(mid[0] + u * half[0], mid[1] + u * half[1])
+    return np.stack([gx.ravel(), gy.ravel()], 1) - c0
+
+
 def _fit_warp(model: "PeriodicDS", z: list[np.ndarray], c0: np.ndarray, y_on: np.ndarray, progress: bool,
-              iterations: int = 600) -> int:
+              box: np.ndarray, distortion: float, iterations: int = 600) -> int:
     """Fit Φ (``model``'s coupling layers) so that the on-cycle samples land on a circle of the loop's
     area, at the phase of their nearest point along one demonstrated revolution (arclength), with
-    Φ(c0) = 0 by construction. Returns the direction of travel (Φ preserves orientation: det J > 0)."""
+    Φ(c0) = 0 by construction, plus ``distortion`` × Φ's mean distortion on the ``box`` points.
+    Returns the direction of travel (Φ preserves orientation: det J > 0)."""
     from scipy.spatial import cKDTree
 
     longest = max(z, key=len)[:, :2] - c0
@@ -737,8 +775,13 @@ def _fit_warp(model: "PeriodicDS", z: list[np.ndarray], c0: np.ndarray, y_on: np
     target = torch.tensor(r0 * np.stack([np.cos(phase), np.sin(phase)], 1))
     params = [model.vW1, model.vb1, model.vW2, model.vb2]
     settings = TrainSettings(lr=1e-2, iterations=iterations, lr_decay=0.995, lr_decay_every=1, patience=iterations)
-    optimise(params, lambda k: ((model.warp(Yt)[0] - target) ** 2).sum(1).mean() / r0 ** 2, settings,
-             "periodic fit (warp)", progress=progress)
+    Box = torch.tensor(box)
+
+    def loss(k: int) -> torch.Tensor:
+        fit = ((model.warp(Yt)[0] - target) ** 2).sum(1).mean() / r0 ** 2
+        return fit + distortion * model.warp_distortion(Box)
+
+    optimise(params, loss, settings, "periodic fit (warp)", progress=progress)
     return direction
 
 

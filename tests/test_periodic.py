@@ -252,3 +252,16 @@ def test_warped_field_is_stable_with_one_cycle_and_the_centre_the_only_critical_
 def test_contraction_needs_the_star_shaped_g():
     with pytest.raises(ValueError, match="warp_layers"):
         PeriodicConfig(warp_layers=2, contraction="smooth", varsigma=0.5)
+
+
+def test_warp_distortion_is_zero_for_the_identity_and_the_condition_number_otherwise():
+    model = _warped_model(2, seed=5)
+    y = torch.tensor(np.random.default_rng(6).uniform(-1.5, 1.5, (300, 2)))
+    sv = np.linalg.svd(model.to_field().warp(y.numpy())[1], compute_uv=False)
+    kappa = sv[:, 0] / sv[:, 1]
+    with torch.no_grad():
+        assert float(model.warp_distortion(y)) == pytest.approx(np.mean((kappa + 1 / kappa) / 2 - 1), rel=1e-9)
+        assert kappa.max() > 1.1                                 # the random Φ is not conformal
+        model.vW2.zero_()
+        model.vb2.zero_()
+        assert float(model.warp_distortion(y)) == pytest.approx(0.0, abs=1e-12)
