@@ -95,10 +95,17 @@ def subsample(demos, k: int):
                  source=demos.source, kind=demos.kind, meta=demos.meta)
 
 
+def default_model_path(source: str) -> Path:
+    """``run.mcap`` → ``run.lfd``, ``lasa:Angle`` → ``Angle.lfd``, a bag directory → ``<dir>.lfd``,
+    in the current directory."""
+    name = source.split(":", 1)[1] if source.startswith(("lasa:", "cycle:")) else Path(source.rstrip("/")).stem
+    return Path((name or "model") + ".lfd")
+
+
 def cmd_fit(a: argparse.Namespace) -> int:
     from learn.data import load_demos
 
-    out = Path(a.output)
+    out = Path(a.output) if a.output else default_model_path(a.source)
     if out.is_dir():
         raise UsageError(f"{out}: is a directory; -o wants a model file name")
     if not out.parent.exists():
@@ -207,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fit", help="fit a model to demonstrations")
     f.add_argument("source", help="lasa:<Shape>, cycle:<name>, demos.npz or run.mcap")
-    f.add_argument("-o", "--output", required=True, help="model file to write (the figure goes to MODEL.png)")
+    f.add_argument("-o", "--output", help="model file to write (the figure goes to MODEL.png); "
+                                           "default: the source's name with .lfd, here")
     f.add_argument("--kind", choices=("discrete", "periodic"), help="default: from the source, else discrete")
     f.add_argument("--preset", choices=PRESET_NAMES, default="fast",
                    help="training settings: fast (default), accurate (periodic: trained longer), paper (the paper's)")

@@ -30,10 +30,11 @@ def assert_one_line_error(r: subprocess.CompletedProcess, *words: str) -> str:
 
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
-    out = tmp_path_factory.mktemp("cli") / "line.lfd"
-    r = learn("fit", "lasa:Line", "-o", str(out), "--iterations", "8", "--seed", "2", "-q",
-              "--subsample", "4")
+    here = tmp_path_factory.mktemp("cli")        # no -o: the model is named after the source, here
+    r = learn("fit", "lasa:Line", "--iterations", "8", "--seed", "2", "-q", "--subsample", "4", cwd=here)
     assert r.returncode == 0, r.stderr
+    out = here / "Line.lfd"
+    assert "wrote Line.lfd and Line.lfd.png" in r.stdout
     return out, r
 
 
@@ -84,7 +85,7 @@ def test_bad_model_files_and_usage_give_one_line_errors(tmp_path, fitted):
     cut.write_bytes(out.read_bytes()[:500])
     assert_one_line_error(learn("check", str(cut)), "cut.lfd")
     assert_one_line_error(learn("check", str(tmp_path / "none.lfd")), "none.lfd", "cannot read")
-    assert_one_line_error(learn("fit", "lasa:Line"), "-o")                       # missing option
+    assert_one_line_error(learn("fit"), "source")                                # missing argument
     assert_one_line_error(learn("fit", "lasa:Line", "-o", str(tmp_path / "no" / "m.lfd")), "does not exist")
     assert_one_line_error(learn("bench", "lasa", "--shapes", "Nope"), "unknown LASA shape")
     assert_one_line_error(learn("frobnicate"), "invalid choice")
