@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "--from-zenoh records live zenoh traffic.")
     r.add_argument("--task", help="reach | lasa:<Shape> | massage | ... | teleop")
     r.add_argument("--demos", type=int, default=7, help="number of demonstrations (default 7)")
-    r.add_argument("-o", "--out", type=Path, required=True, help="output .mcap file")
+    r.add_argument("-o", "--out", type=Path, default=Path("run.mcap"), help="output .mcap file (default run.mcap)")
+    r.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
     r.add_argument("--seed", type=int, default=0, help="seed of the teacher's variability and the pushes")
     r.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
     r.add_argument("--gui", action="store_true", help="open PyBullet's window (watch, or drag the arm)")
@@ -69,7 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "Keys: w/s ±x, a/d ±y, r/f ±z (arrows for x/y), space stop, +/- speed, Enter start/stop an "
                        "episode, x discard the open (else the last) episode, p push the arm, t teaching mode, "
                        "Esc or Ctrl-C quit (the file is finalised). Starts its own robot unless --attach.")
-    t.add_argument("-o", "--out", type=Path, required=True, help="output .mcap file")
+    t.add_argument("-o", "--out", type=Path, default=Path("teleop.mcap"),
+                   help="output .mcap file (default teleop.mcap)")
+    t.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
     t.add_argument("--task", default=None, help="start at this task's start pose, draw its target and path "
                                                 "(reach, lasa:<Shape>, massage, wipe); episodes are of this task")
     t.add_argument("--gui", action="store_true", help="open PyBullet's window: watch the arm, drag it with the mouse "
@@ -113,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"collect: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
+        if args.command in ("record", "teleop"):
+            _refuse_to_replace(args.out, args.overwrite)
         return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
                 "export": _export}[args.command](args)
     except (RecordingError, ValueError, OSError) as e:
@@ -124,6 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"collect {args.command}: interrupted", file=sys.stderr)
         return INTERRUPTED
+
+
+def _refuse_to_replace(out: Path, overwrite: bool) -> None:
+    # a recording is hours of someone's teaching: never replaced by a re-run unless asked
+    if out.exists() and not overwrite:
+        kind = "a directory" if out.is_dir() else f"{out.stat().st_size} bytes"
+        raise RecordingError(f"{out}: already exists ({kind}); choose another -o or pass --overwrite")
 
 
 def _record(args: argparse.Namespace) -> int:

@@ -73,6 +73,22 @@ def assert_one_line(err: str, path, what: str) -> None:
     assert "Traceback" not in err
 
 
+def test_a_recording_is_never_replaced_unless_asked(recorded, capsys, tmp_path):
+    _, out = recorded
+    before = out.read_bytes()
+    for command in ("record", "teleop"):
+        assert main([command, "--task", "reach", "-o", str(out), "--quiet"][: 6 if command == "record" else 5]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.endswith("already exists (%d bytes); choose another -o or pass --overwrite" % len(before)), err
+        assert str(out) in err and len(err.splitlines()) == 1
+    assert out.read_bytes() == before
+    again = tmp_path / "again.mcap"
+    again.write_bytes(b"an older file")
+    assert main(["record", "--task", "reach", "--demos", "1", "-o", str(again), "--quiet", "--rate", "50",
+                 "--overwrite"]) == 0
+    assert len(read_recording(again).complete_episodes) == 1
+
+
 def test_bad_files_give_one_line_errors_and_exit_2(recorded, capsys, tmp_path):
     _, good = recorded
     for what, path in bad_files(tmp_path, good).items():
@@ -101,7 +117,6 @@ def test_bad_options_are_one_line_errors(capsys, tmp_path):
          "cannot write"),
         (["record", "--from-zenoh", "panda/**", "-o", str(out), "--duration", "-1"], "--duration must be > 0"),
         (["repair", str(tmp_path / "missing.mcap"), "-o", str(out)], "cannot open"),
-        (["record", "--task", "reach"], "required: -o/--out"),
         (["record", "--task", "reach", "--demos", "many", "-o", str(out)], "invalid int value: 'many'"),
         (["inspect", str(out)], "invalid choice: 'inspect'"),
     ]
