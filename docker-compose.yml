@@ -26,7 +26,7 @@ services:
     command: ["serve", "start", "--model", "/data/model.lfd",
               "--mode", "client", "--connect", "tcp/router:7447"]
 
-  recorder:
+  recorder:            # refuses to replace an existing data/live.mcap: move it away, or add "--overwrite"
     image: lfd-panda:latest
     depends_on: [router, sim]
     volumes: ["./data:/data"]
