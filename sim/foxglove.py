@@ -354,8 +354,8 @@ class LiveView:
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            else:
-                next_t = time.monotonic()
+            elif delay < -period:     # a frame more than a period late: start the schedule afresh,
+                next_t = time.monotonic()   # a shorter slip is caught up so the rate stays `rate`
             try:
                 item = self._followed(push) if self._followers else self._latest
                 now = time.monotonic()
