@@ -37,7 +37,11 @@ Fitting (``fit_discrete``), all closed form or full-batch quasi-Newton:
    are cut across by the demonstrated velocities v with a margin m, so the projection rarely acts;
    one a per frequency scale of Ω;
 3. of the (λ, Ω scale) candidates, the one whose RK4 reproductions from the demos' starts stay
-   closest to the demos (mean squared position error) is kept.
+   closest to the demos (mean squared position error) is kept;
+4. its W is polished by a few Gauss-Newton steps on the reproductions' position error (the
+   sensitivities ∂x̂/∂W carried through the rollout by the linearised step) plus the ridge objective
+   of 1, from the demos' starts and from jittered copies of them (so starts beside the demos
+   improve too, not only the demos' own).
 """
 
 from __future__ import annotations
@@ -56,7 +60,7 @@ class DiscreteConfig:
     dim: int = 2
     centres: tuple[int, ...] = (400, 60)       # RBF units of the proposal network, per width ...
     sigmas: tuple[float, ...] = (0.07, 0.3)    # ... (normalised units): fine detail and a smooth flow around it
-    ridges: tuple[float, ...] = (3e-5, 1e-4)   # ridge λ·N on W: one candidate each
+    ridges: tuple[float, ...] = (1e-5, 3e-5)   # ridge λ·N on W: one candidate each
     aug: float = 0.02             # pull-back samples: displacement across the motion (normalised units)
     pull: float = 5.0             # ... and their steering gain back onto the demo (1/s)
     aug_copies: int = 2
@@ -75,6 +79,11 @@ class DiscreteConfig:
     rho: float = 0.1              # ρ: width of the floor at the target
     eta: float = 1.0              # η: floor away from the demos ...
     n0: float = 0.3               # ... where Σφ ≪ N₀
+    polish: int = 3               # Gauss-Newton steps of W on the RK4 reproductions' position error ...
+    polish_alpha: float = 10.0    # ... plus this weight × the ridge objective of step 1
+    polish_stride: int = 8        # ... reproductions compared with every polish_stride-th demo sample
+    polish_jitter: float = 0.02   # ... also from each demo's start moved this far (normalised) ...
+    polish_copies: int = 2        # ... this many times (held-out starts: not only the demos' own)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -169,7 +178,9 @@ class DiscreteField:
         grad = 2.0 * k[:, None] * z + (r * _sigmoid(pre))[:, None] * gu
         return k * rr, grad, rr
 
-    def _velocity(self, z: np.ndarray) -> np.ndarray:
+    def _velocity(self, z: np.ndarray, with_dW: bool = False):
+        """ż (N, d); ``with_dW`` also ∂ż/∂W[j, :] = (φ_j − φ_j(0)) M as (ż, φ − φ(0), M), with
+        M = I − n'(s) ∇V∇Vᵀ/|∇V|² (N, d, d) (the switch's softness τ held fixed)."""
         c = self.cfg
         V, gV, rr = self._V_grad(z)
         phi = self._units(z)
@@ -180,7 +191,12 @@ class DiscreteField:
         n = (1.0 + c.gamma) * tau * _softplus(s / tau)
         sat = 1.0 / np.sqrt(1.0 + rr / c.R ** 2)
         beta = 2.0 * c.kappa * V * (1.0 / (1.0 + rr / c.rho ** 2) + c.eta * sat / (1.0 + phi.sum(1) / c.n0))
-        return ft - ((n + beta) / gg)[:, None] * gV
+        zdot = ft - ((n + beta) / gg)[:, None] * gV
+        if not with_dW:
+            return zdot
+        dn = (1.0 + c.gamma) * _sigmoid(s / tau)
+        M = np.eye(self.dim)[None] - (dn / gg)[:, None, None] * gV[:, :, None] * gV[:, None, :]
+        return zdot, phi - self._phi0, M
 
     def velocity_one(self, z: np.ndarray) -> np.ndarray:
         """``_velocity`` for one point (d,): numpy for the unit layers, plain floats for the d-vectors
@@ -328,6 +344,99 @@ def _reproduction_error(field: DiscreteField, zs: list[np.ndarray], ts: list[np.
     return float(err) if math.isfinite(err) else math.inf
 
 
+def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targets: np.ndarray,
+                         mask: np.ndarray, want_S: bool = True):
+    """RK4 rollouts (K steps h (K, n)) from ``starts`` (n, d); Σ|x̂_k − target_k|² over ``mask`` (K, n);
+    with ``want_S`` also the Gauss-Newton terms Σ SᵀS, Σ Sᵀr of the sensitivity S = ∂x̂/∂vec(W)
+    (propagated by the linearised Euler step S ← S + h (∂ż/∂x S + ∂ż/∂W))."""
+    n, d = starts.shape
+    D = field._D
+    x = starts.copy()
+    S = np.zeros((n, d, D * d)) if want_S else None
+    rows: list[np.ndarray] = []
+    res: list[np.ndarray] = []
+    err, eps = 0.0, 1e-6
+    eye = np.eye(d)
+    for k in range(len(h)):
+        hk = h[k][:, None]
+        if want_S:
+            f0, dphi, M = field._velocity(x, with_dW=True)
+            A = np.stack([(field._velocity(x + eps * eye[j]) - field._velocity(x - eps * eye[j])) / (2 * eps)
+                          for j in range(d)], axis=2)                   # ∂ż/∂x (n, d, d)
+            B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
+            S = S + h[k][:, None, None] * (A @ S + B)
+            k1 = f0
+        else:
+            k1 = field._velocity(x)
+        k2 = field._velocity(x + 0.5 * hk * k1)
+        k3 = field._velocity(x + 0.5 * hk * k2)
+        k4 = field._velocity(x + hk * k3)
+        x = x + hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        m = mask[k]
+        r = (x - targets[k]) * m[:, None]
+        err += float((r * r).sum())
+        if want_S:
+            live = m > 0
+            rows.append(S[live].reshape(-1, D * d))
+            res.append(r[live].reshape(-1))
+    if not want_S:
+        return err, None, None
+    J, r = np.concatenate(rows), np.concatenate(res)
+    return err, J.T @ J, J.T @ r
+
+
+def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], PtP: np.ndarray, PtY: np.ndarray,
+            lam: float, n_fit: int, rng: np.random.Generator) -> DiscreteField:
+    """Gauss-Newton steps on vec(W) for  Σ|x̂_k − x_k|²/K + α (|PW − Y|² + λN|W|²)/N  (N = n_fit):
+    RK4 reproductions x̂ from the demos' starts (and from jittered copies of them) compared with
+    every polish_stride-th demo sample, plus step 1's ridge objective. A step is kept only if that
+    objective decreases (halved twice before giving up): the result is never worse than the ridge fit
+    by this measure, and V̇ < 0 holds whatever W is."""
+    cfg = field.cfg
+    D, d = field._D, field.dim
+    sub = [np.unique(np.r_[np.arange(0, len(t), cfg.polish_stride), len(t) - 1]) for t in ts]
+    K, n = max(len(i) for i in sub) - 1, len(zs)
+    h, targets, mask = np.zeros((K, n)), np.zeros((K, n, d)), np.zeros((K, n))
+    for i, (z, t, ix) in enumerate(zip(zs, ts, sub)):
+        m = len(ix) - 1
+        h[:m, i] = np.diff(t[ix])
+        targets[:m, i] = z[ix[1:]]
+        targets[m:, i] = z[ix[-1]]
+        mask[:m, i] = 1.0
+    starts = np.stack([z[0] for z in zs])
+    if cfg.polish_copies:
+        e = rng.normal(size=(cfg.polish_copies * n, d))
+        e *= cfg.polish_jitter / np.linalg.norm(e, axis=1, keepdims=True)
+        starts = np.concatenate([starts, np.tile(starts, (cfg.polish_copies, 1)) + e])
+        h, targets, mask = (np.concatenate([a] * (cfg.polish_copies + 1), axis=1) for a in (h, targets, mask))
+    nk = float(mask.sum())
+    Hr = PtP + lam * n_fit * np.eye(D)
+    alpha = cfg.polish_alpha / n_fit
+    Hr_big = np.kron(Hr, np.eye(d))
+
+    def ridge(W):                      # step 1's objective, up to a constant
+        return float(np.sum(W * (Hr @ W)) - 2 * np.sum(W * PtY))
+
+    W = field.arrays["W"]
+    err, H, g = _rollout_sensitivity(field, starts, h, targets, mask)
+    E = err / nk + alpha * ridge(W)
+    for it in range(cfg.polish):
+        grad = g / nk + alpha * (Hr @ W - PtY).reshape(-1)
+        step = -np.linalg.solve(H / nk + alpha * Hr_big + 1e-12 * np.eye(D * d), grad).reshape(D, d)
+        for frac in (1.0, 0.5, 0.25):
+            Wn = W + frac * step
+            cand = DiscreteField(cfg, {**field.arrays, "W": Wn})
+            with np.errstate(all="ignore"):
+                errn, Hn, gn = _rollout_sensitivity(cand, starts, h, targets, mask, want_S=it + 1 < cfg.polish)
+            En = errn / nk + alpha * ridge(Wn)
+            if math.isfinite(En) and En < E:
+                field, W, E, H, g = cand, Wn, En, Hn, gn
+                break
+        else:
+            break
+    return field
+
+
 def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: bool = True,
                  config: DiscreteConfig | None = None) -> tuple[DiscreteField, dict]:
     """Fit the stable point-to-point DS to demos ``z[i]`` (n_i, k) (normalised) at times ``t[i]``.
@@ -364,19 +473,24 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
     # 2. the Lyapunov shape, one per bandwidth; of all (λ, bandwidth) pairs the one whose RK4
     #    reproductions from the demos' starts track them best is kept
     stride = max(1, len(X) // 2000)
-    best, nit = (math.inf, None, math.nan), 0
+    best, nit = (math.inf, None, math.nan, None), 0
     for bw in cfg.g_bandwidths:
         a, it, loss = _fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, min(cfg.g_iterations, settings.iterations),
                                  progress)
         nit += it
-        for W in Ws:
+        for W, lam in zip(Ws, cfg.ridges):
             candidate = DiscreteField(cfg, {"C": C, "S": S, "W": W, "Om": Om0 * bw, "b": b, "a": a})
             err = _reproduction_error(candidate, zs, ts)
             if err < best[0] or best[1] is None:
-                best = (err, candidate, loss)
+                best = (err, candidate, loss, lam)
     field = best[1]
+    # 3. the kept candidate's W polished on its reproductions (and on starts beside the demos')
+    err = best[0]
+    if cfg.polish:
+        field = _polish(field, zs, ts, PtP, PtY, best[3], len(Xa), rng)
+        err = _reproduction_error(field, zs, ts)
     gV = field.lyapunov_grad(X)
-    info = {"iterations": nit, "loss": best[2], "reproduction_rms": math.sqrt(best[0]), "seconds": time.monotonic() - t0, "cpu_seconds": time.process_time() - c0,
+    info = {"iterations": nit, "loss": best[2], "reproduction_rms": math.sqrt(err), "seconds": time.monotonic() - t0, "cpu_seconds": time.process_time() - c0,
             "violations": float(np.mean((gV * Y).sum(1) > 0)),
             "vrmse_normalised": float(np.sqrt(((field.velocity(X) - Y) ** 2).sum(1).mean())),
             "settings": settings.to_dict(), "config": cfg.to_dict()}

@@ -124,6 +124,14 @@ def test_trained_model_fits_is_stable_and_converges(trained):
     assert np.linalg.norm(x, axis=1).max() < 1e-2
 
 
+def test_polish_brings_the_reproductions_closer_to_the_demos(trained):
+    field, info, zs, ts = trained
+    unpolished, info0 = fit_discrete(zs, ts, TrainSettings(seed=0), progress=False, config=DiscreteConfig(polish=0))
+    np.testing.assert_array_equal(unpolished.arrays["Om"], field.arrays["Om"])     # same V: only W moved
+    assert not np.array_equal(unpolished.arrays["W"], field.arrays["W"])
+    assert info["reproduction_rms"] < info0["reproduction_rms"], (info["reproduction_rms"], info0["reproduction_rms"])
+
+
 def test_fit_is_reproducible_with_a_seed(trained):
     field, _, zs, ts = trained
     again, _ = fit_discrete(zs, ts, TrainSettings(seed=0), progress=False)
