@@ -484,7 +484,7 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
             if err < best[0] or best[1] is None:
                 best = (err, candidate, loss, lam)
     field = best[1]
-    # 3. the kept candidate's W polished on its reproductions (and on starts beside the demos')
+    # 4. the kept candidate's W polished on its reproductions (and on starts beside the demos')
     err = best[0]
     if cfg.polish:
         field = _polish(field, zs, ts, PtP, PtY, best[3], len(Xa), rng)
