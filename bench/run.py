@@ -137,6 +137,12 @@ def _previous_sections(readme: Path) -> dict[str, str]:
     return found
 
 
+def _stored_section(suite: Suite, out: Path) -> str | None:
+    """A section from the Markdown a suite wrote in an earlier run, when the README has none for it."""
+    texts = [(out / m).read_text().strip() for m in suite.markdown if (out / m).exists()]
+    return f"## {suite.name} (earlier run)\n\n" + "\n\n".join(texts) if any(texts) else None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(OUT_DIR))
@@ -153,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     kept = _previous_sections(out / "README.md") if a.only else {}
     sections, ok = run_suites(suites, out)
     fresh = dict(zip((s.name for s in suites), sections))
-    ordered = [fresh.get(s.name) or kept.get(s.name) for s in SUITES]
+    ordered = [fresh.get(s.name) or kept.get(s.name) or _stored_section(s, out) if a.only else fresh.get(s.name)
+               for s in SUITES]
     stamp = time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())
     note = f" (this run: {', '.join(fresh)}; the other sections are from the previous run)" if a.only else ""
     readme = (f"# Benchmark results\n\nMade by `make bench` (`python -m bench.run`) on {stamp}{note}; "

@@ -56,3 +56,7 @@ def test_only_some_suites_keeps_the_other_sections_of_the_readme(tmp_path):
     assert f"## {other} (12 s)\n\nthe old table" in readme
     assert "## collect: recording (" in readme and "| " in readme.split("## collect: recording")[1]
     assert readme.index(f"## {other}") < readme.index("## collect: recording")
+    (tmp_path / SUITES[1].markdown[0]).write_text("a table written by an earlier run")   # not in the README
+    assert main(["--out", str(tmp_path), "--only", "collect"]) == 0
+    readme = (tmp_path / "README.md").read_text()
+    assert f"## {SUITES[1].name} (earlier run)\n\na table written by an earlier run" in readme
