@@ -126,15 +126,18 @@ def run_suites(suites: list[Suite], out_dir: Path) -> tuple[list[str], bool]:
 
 def _previous_sections(readme: Path) -> dict[str, str]:
     """The ``## <suite name> (N s)`` sections of an earlier README, by suite name, so that a run of
-    ``--only`` some suites keeps the others' results."""
+    ``--only`` some suites keeps the others' results (a suite's own ``##`` headings stay inside it)."""
     if not readme.exists():
         return {}
-    found = {}
-    for part in readme.read_text().split("\n## ")[1:]:
-        for suite in SUITES:
-            if part.startswith(suite.name + " (") or part.startswith(suite.name + "\n"):
-                found[suite.name] = "## " + part.strip()
-    return found
+    found: dict[str, list[str]] = {}
+    current: list[str] | None = None
+    for line in readme.read_text().splitlines():
+        suite = next((x for x in SUITES if line == f"## {x.name}" or line.startswith(f"## {x.name} (")), None)
+        if suite is not None:
+            current = found.setdefault(suite.name, [])
+        if current is not None:
+            current.append(line)
+    return {name: "\n".join(lines).strip() for name, lines in found.items()}
 
 
 def _stored_section(suite: Suite, out: Path) -> str | None:

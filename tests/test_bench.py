@@ -50,10 +50,11 @@ def test_only_some_suites_keeps_the_other_sections_of_the_readme(tmp_path):
     from bench.run import SUITES, main
 
     other = SUITES[0].name
-    (tmp_path / "README.md").write_text(f"# Benchmark results\n\nold\n\n## {other} (12 s)\n\nthe old table\n")
+    (tmp_path / "README.md").write_text(f"# Benchmark results\n\nold\n\n## {other} (12 s)\n\nthe old table\n\n"
+                                        "## a heading of that suite's own\n\nmore of it\n")
     assert main(["--out", str(tmp_path), "--only", "collect"]) == 0
     readme = (tmp_path / "README.md").read_text()
-    assert f"## {other} (12 s)\n\nthe old table" in readme
+    assert f"## {other} (12 s)\n\nthe old table\n\n## a heading of that suite's own\n\nmore of it" in readme
     assert "## collect: recording (" in readme and "| " in readme.split("## collect: recording")[1]
     assert readme.index(f"## {other}") < readme.index("## collect: recording")
     (tmp_path / SUITES[1].markdown[0]).write_text("a table written by an earlier run")   # not in the README
