@@ -741,8 +741,6 @@ def _star_shaped(z: list[np.ndarray], c0: np.ndarray, back: float = 0.1, stride:
     return float(np.mean(fractions)) <= back
 
 
-
-
 def _box_points(xy: np.ndarray, c0: np.ndarray, n: int = 20) -> np.ndarray:
     """An n × n grid over the samples' bounding box doubled in width about its middle, relative to c0:
     where starts come from, and where Φ is not held by any sample."""
