@@ -201,18 +201,19 @@ def _answers_while(robot, x, seconds: float, start_seq: int):
     return out, seq
 
 
-def _answers_until(robot, x, done, start_seq: int, after: float = 0.3, timeout: float = 15.0):
-    """Publish states until ``done()`` holds, then ``after`` s more; every one must be answered.
+def _answers_until(robot, x, done, start_seq: int, after: int = 300, timeout: float = 15.0):
+    """Publish states until ``done()`` holds, then ``after`` states more; every one must be answered.
 
-    Waits for the event, not for a fixed time: a loaded machine loads the new model later."""
-    out, seq, deadline, t_done = [], start_seq, time.monotonic() + timeout, None
+    Waits for the event, not for a fixed time: a loaded machine loads the new model later. ``after``
+    counts states (1 ms apart in state time, which the acceleration limit follows), not seconds, so
+    the answers have the same time to turn towards a new target however slow the machine."""
+    out, seq, deadline, seq_done = [], start_seq, time.monotonic() + timeout, None
     while True:
         out.append(robot.ask(_state(seq, x, t=seq * 1e-3), timeout=1.0))
         seq += 1
-        now = time.monotonic()
-        if t_done is None and done():
-            t_done = now
-        if (t_done is not None and now - t_done >= after) or now > deadline:
+        if seq_done is None and done():
+            seq_done = seq
+        if (seq_done is not None and seq - seq_done >= after) or time.monotonic() > deadline:
             return out, seq                 # past the deadline the asserts say what did not happen
 
 

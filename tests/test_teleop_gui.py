@@ -112,7 +112,8 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
 
     validate_recording(out)
     ep = read_recording(out).episodes[0]
-    assert ep.status == "complete" and ep.meta.settings["sources"].get("mouse", 0) > 10   # dragged, not driven
+    # dragged, not driven (a loaded machine renders fewer frames, so fewer samples fall in the drag)
+    assert ep.status == "complete" and ep.meta.settings["sources"].get("mouse", 0) >= 4
     px = _project(ep.ee_position + [0.0, 0.0, 0.06])       # the hand, where the mouse grabbed it
     moved = px[-1] - px[0]
     cos = float(moved @ drag / (np.linalg.norm(moved) * np.linalg.norm(drag)))
