@@ -52,6 +52,14 @@ def _moved(model_file: Path, offset, out: Path) -> Path:
     return out
 
 
+def _served_velocity(model_path: Path, x, max_speed: float = 0.2) -> np.ndarray:
+    """What the policy answers at ``x`` once the acceleration limit has settled: the model's
+    velocity, scaled down to ``max_speed``."""
+    v = load_model(model_path).velocity(np.asarray(x, dtype=float))
+    n = float(np.linalg.norm(v))
+    return v if n <= max_speed else v * (max_speed / n)
+
+
 def _state(seq: int, x, t: float | None = None) -> RobotState:
     z7 = [0.0] * 7
     return RobotState(t=seq * 1e-3 if t is None else t, seq=seq, joint_names=[f"j{i}" for i in range(7)],
@@ -227,12 +235,15 @@ def test_model_file_swap_and_put_change_the_motion_without_missing_a_state(loop,
     swapped, seq = _answers_until(robot, x, lambda: node.stats.model_swaps >= 1, seq)
     assert node.info()["model_swaps"] == 1
     assert swapped[-1].linear[1] > 0.05                # now it moves towards +y
+    assert np.allclose(swapped[-1].linear, _served_velocity(served, x), atol=1e-6)
     # 2) a put on <robot>/policy/model names another file: target 10 cm along -x
     other = _moved(model_file, [-0.1, 0.0, 0.0], tmp_path / "other.lfd")
     robot.session.put(KEYS.policy_model, str(other).encode())
     put, seq = _answers_until(robot, x, lambda: node.stats.model_swaps >= 2, seq)
     assert node.info()["model_swaps"] == 2
-    assert put[-1].linear[0] < -0.05
+    # exactly the other model's (bounded) velocity, which is not the first swap's
+    assert np.allclose(put[-1].linear, _served_velocity(other, x), atol=1e-6)
+    assert np.linalg.norm(np.subtract(put[-1].linear, swapped[-1].linear)) > 0.05
     # 3) a bad path keeps the current model
     robot.session.put(KEYS.policy_model, str(tmp_path / "missing.lfd").encode())
     (tmp_path / "junk.lfd").write_bytes(b"not a model")
@@ -240,7 +251,7 @@ def test_model_file_swap_and_put_change_the_motion_without_missing_a_state(loop,
     kept, seq = _answers_until(robot, x, lambda: node.stats.model_errors >= 2, seq)
     info = node.info()
     assert info["model_errors"] == 2 and info["model_swaps"] == 2
-    assert kept[-1].linear[0] < -0.05
+    assert np.allclose(kept[-1].linear, put[-1].linear, atol=1e-6)       # still the put model
     assert info["model"]["path"] == str(other)
 
 
