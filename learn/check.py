@@ -16,8 +16,9 @@ point-to-point models, whose speed is bounded by construction — a periodic mod
 cycle grows with the distance from it, and serving clamps commands anyway.
 
 ``fast=True`` is the same check, smaller (``FAST``: 10 000 samples, a 4-per-axis grid, 20 random
-starts): what a policy runs before it swaps a model in. It stops at the first failed row — a bad
-model is refused in milliseconds, a good one passes in well under a second.
+starts): what a policy runs before it swaps a model in. It stops at the first batch of 2000 samples
+that fails a row, and skips the rollouts once refused — a bad model is refused in milliseconds, a
+good one passes in well under a second.
 """
 
 from __future__ import annotations
@@ -123,8 +124,12 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
     report = CheckReport(kind=motion.kind, samples=len(z))
     vdot_bad = radial_bad = v_bad = 0
     worst_vdot, worst_radial, max_speed, finite = -math.inf, math.inf, 0.0, True
+    demo_speed = float((motion.metadata.get("data") or {}).get("speed_max") or 0.0)
+    speed_bound = SPEED_LIMIT * demo_speed if motion.kind == "discrete" and demo_speed > 0 else math.inf
+    n = 0
     with np.errstate(all="ignore"):
-        for zc in _chunks(z):
+        for zc in _chunks(z, 2000 if fast else 5000):
+            n += len(zc)
             v = field_.velocity(zc)
             g = field_.lyapunov_grad(zc)
             V = field_.lyapunov(zc)
@@ -143,8 +148,10 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
                 vdot_bad += int(np.sum(~(vdot_rel <= 1e-9)))
             worst_vdot = max(worst_vdot, float(np.nanmax(vdot_rel)))
             max_speed = max(max_speed, float(np.nanmax(speed)) * motion.scale)
+            if fast and (not finite or vdot_bad or radial_bad or v_bad or max_speed > speed_bound):
+                break                  # refused already: the other samples would only cost time
+    report.samples = n
     units = motion.metadata.get("units") or "units"
-    n = len(z)
     if motion.kind == "discrete":
         report.add("V > 0", f"{n - v_bad}/{n}", "all samples", v_bad == 0)
         report.add("dV/dt < 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
@@ -155,7 +162,6 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
         report.add("|xdot(target)|", f"{v0:.2e} {units}/s", "<= 1e-9 x scale", v0 <= 1e-9 * motion.scale)
     else:
         report.add("dV/dt <= 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
-    demo_speed = float((motion.metadata.get("data") or {}).get("speed_max") or 0.0)
     if motion.kind == "periodic":
         # the normal pull grows with the distance from the cycle (f4 ∝ (g − δ)∇g); far from the data
         # the speed is large by design and the serving side clamps it: reported, not judged

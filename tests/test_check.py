@@ -47,6 +47,14 @@ def test_unstable_field_fails_the_lyapunov_rows():
     assert "FAIL" in r.table()
 
 
+def test_the_fast_check_refuses_at_the_first_failing_batch_and_passes_whole_on_a_good_field():
+    bad = check(_motion(np.eye(2)), fast=True)
+    assert not bad.ok and bad.samples == 2000                  # one batch, no rollouts
+    assert not any(row.name == "grid convergence" for row in bad.rows)
+    good = check(_motion(-np.eye(2)), fast=True)
+    assert good.ok and good.samples == 12_000, good.table()   # every sample and the grid
+
+
 def test_rotation_without_decay_is_not_asymptotically_stable():
     r = check(_motion(np.array([[0.0, -1.0], [1.0, 0.0]])), samples=5000)   # V̇ = 0: not < 0
     assert not r.ok and any(row.name == "dV/dt < 0" and not row.ok for row in r.rows)
