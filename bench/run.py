@@ -162,8 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     kept = _previous_sections(out / "README.md") if a.only else {}
     sections, ok = run_suites(suites, out)
     fresh = dict(zip((s.name for s in suites), sections))
-    ordered = [fresh.get(s.name) or kept.get(s.name) or _stored_section(s, out) if a.only else fresh.get(s.name)
-               for s in SUITES]
+    if a.only:      # the suites not run keep their earlier sections
+        ordered = [fresh.get(s.name) or kept.get(s.name) or _stored_section(s, out) for s in SUITES]
+    else:
+        ordered = [fresh.get(s.name) for s in SUITES]
     stamp = time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())
     note = f" (this run: {', '.join(fresh)}; the other sections are from the previous run)" if a.only else ""
     readme = (f"# Benchmark results\n\nMade by `make bench` (`python -m bench.run`) on {stamp}{note}; "

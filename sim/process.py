@@ -1,7 +1,7 @@
 """What every long-running node does to its own process at start.
 
-:func:`lower_this_threads_priority` lets a side thread (a live view, a ROS 2 publisher) take only the
-CPU the robot's tick thread leaves: Linux nice values are per thread.
+:func:`lower_this_threads_priority` lets a side thread (the live view) take only the CPU the robot's
+tick thread leaves: Linux nice values are per thread.
 
 :func:`return_large_blocks_to_the_os` fixes glibc's mmap threshold at its default (128 KiB). glibc
 otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
