@@ -103,7 +103,11 @@ def test_an_independent_ros2_peer_sees_decodes_and_drives_the_robot(sdk, router,
         assert sim.poll() is None, sim.stderr.read()
         for topic, typename in TOPICS.items():
             assert seen[topic] == [typename], (topic, seen[topic])
-        info = sdk.get_topic_info("/panda/ee_pose", router_port=router, timeout=1.0, verbose=True)
+        infos = []          # the SDK answers None when its liveliness query times out: ask again
+        _wait(lambda: infos.append(sdk.get_topic_info("/panda/ee_pose", router_port=router, timeout=1.0,
+                                                      verbose=True)) or infos[-1] is not None,
+              30, "the SDK's topic info for /panda/ee_pose")
+        info = infos[-1]
         pubs = [(e.node_namespace, e.node_name, e.type_hash) for e in info.publishers]
         assert ("/", "panda_sim", ros2.type_hash(ros2.POSE_STAMPED)) in pubs, pubs
 
