@@ -344,8 +344,6 @@ class LiveView:
 
     # ------------------------------------------------------------ view thread
     def _view_loop(self) -> None:
-        from sim.process import lower_this_threads_priority
-        lower_this_threads_priority()      # the robot's tick thread first: the view takes what CPU is left
         period = 1.0 / self.settings.rate
         path: deque = deque(maxlen=int(PATH_SECONDS * self.settings.rate))
         last_seq, last_static, last_stats = -1, 0.0, 0.0

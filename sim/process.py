@@ -1,8 +1,5 @@
 """What every long-running node does to its own process at start.
 
-:func:`lower_this_threads_priority` lets a side thread (the live view) take only the CPU the robot's
-tick thread leaves: Linux nice values are per thread.
-
 :func:`return_large_blocks_to_the_os` fixes glibc's mmap threshold at its default (128 KiB). glibc
 otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
 temporaries — a model check's sample batches, a multi-megabyte payload — come from the heap and stay
@@ -15,8 +12,6 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
-import os
-import threading
 
 log = logging.getLogger("sim.process")
 _M_MMAP_THRESHOLD = -3          # mallopt parameter number (malloc.h)
@@ -34,13 +29,3 @@ def return_large_blocks_to_the_os() -> bool:
     if not ok:
         log.debug("mallopt unavailable: large freed blocks may stay in RSS")
     return ok
-
-
-def lower_this_threads_priority(niceness: int = 10) -> bool:
-    """Raise the calling thread's nice value by ``niceness`` (Linux; elsewhere a no-op returning False)."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + niceness)
-        return True
-    except (AttributeError, OSError):
-        return False
