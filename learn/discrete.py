@@ -332,42 +332,51 @@ def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, 
     return res.x, int(res.nit), float(res.fun)
 
 
+def _every(ts: list[np.ndarray], stride: int) -> list[np.ndarray]:
+    """Indices of every ``stride``-th sample of each demo, its last sample always kept."""
+    return [np.unique(np.r_[np.arange(0, len(t), stride), len(t) - 1]) for t in ts]
+
+
 def _reproduction_error(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray],
                         stride: int = 8) -> float:
     """Mean squared position error of RK4 reproductions from the demos' starts (every stride-th sample)."""
     from learn.rollout import reproduce_all
 
-    sub = [np.unique(np.r_[np.arange(0, len(t), stride), len(t) - 1]) for t in ts]
+    sub = _every(ts, stride)
     with np.errstate(all="ignore"):
         rep = reproduce_all(field.velocity, [t[i] for t, i in zip(ts, sub)], [z[0] for z in zs])
     err = np.mean([((r - z[i]) ** 2).sum(1).mean() for r, z, i in zip(rep, zs, sub)])
     return float(err) if math.isfinite(err) else math.inf
 
 
+def _masked_error(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targets: np.ndarray,
+                  mask: np.ndarray) -> float:
+    """Σ|x̂_k − target_k|² over ``mask`` (K, n) of RK4 rollouts (K steps h (K, n)) from ``starts`` (n, d)."""
+    from learn.rollout import rk4
+
+    r = (rk4(field._velocity, starts, h)[1:] - targets) * mask[..., None]
+    return float((r * r).sum())
+
+
 def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targets: np.ndarray,
-                         mask: np.ndarray, want_S: bool = True):
-    """RK4 rollouts (K steps h (K, n)) from ``starts`` (n, d); Σ|x̂_k − target_k|² over ``mask`` (K, n);
-    with ``want_S`` also the Gauss-Newton terms Σ SᵀS, Σ Sᵀr of the sensitivity S = ∂x̂/∂vec(W)
-    (propagated by the linearised Euler step S ← S + h (∂ż/∂x S + ∂ż/∂W))."""
+                         mask: np.ndarray):
+    """``_masked_error`` and the Gauss-Newton terms Σ SᵀS, Σ Sᵀr of the sensitivity S = ∂x̂/∂vec(W)
+    (propagated by the linearised Euler step S ← S + h (∂ż/∂x S + ∂ż/∂W)) along the same RK4 rollouts."""
     n, d = starts.shape
     D = field._D
     x = starts.copy()
-    S = np.zeros((n, d, D * d)) if want_S else None
+    S = np.zeros((n, d, D * d))
     rows: list[np.ndarray] = []
     res: list[np.ndarray] = []
     err, eps = 0.0, 1e-6
     eye = np.eye(d)
     for k in range(len(h)):
         hk = h[k][:, None]
-        if want_S:
-            f0, dphi, M = field._velocity(x, with_dW=True)
-            A = np.stack([(field._velocity(x + eps * eye[j]) - field._velocity(x - eps * eye[j])) / (2 * eps)
-                          for j in range(d)], axis=2)                   # ∂ż/∂x (n, d, d)
-            B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
-            S = S + h[k][:, None, None] * (A @ S + B)
-            k1 = f0
-        else:
-            k1 = field._velocity(x)
+        k1, dphi, M = field._velocity(x, with_dW=True)
+        A = np.stack([(field._velocity(x + eps * eye[j]) - field._velocity(x - eps * eye[j])) / (2 * eps)
+                      for j in range(d)], axis=2)                   # ∂ż/∂x (n, d, d)
+        B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
+        S = S + h[k][:, None, None] * (A @ S + B)
         k2 = field._velocity(x + 0.5 * hk * k1)
         k3 = field._velocity(x + 0.5 * hk * k2)
         k4 = field._velocity(x + hk * k3)
@@ -375,12 +384,9 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
         m = mask[k]
         r = (x - targets[k]) * m[:, None]
         err += float((r * r).sum())
-        if want_S:
-            live = m > 0
-            rows.append(S[live].reshape(-1, D * d))
-            res.append(r[live].reshape(-1))
-    if not want_S:
-        return err, None, None
+        live = m > 0
+        rows.append(S[live].reshape(-1, D * d))
+        res.append(r[live].reshape(-1))
     J, r = np.concatenate(rows), np.concatenate(res)
     return err, J.T @ J, J.T @ r
 
@@ -394,7 +400,7 @@ def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], Pt
     by this measure, and V̇ < 0 holds whatever W is."""
     cfg = field.cfg
     D, d = field._D, field.dim
-    sub = [np.unique(np.r_[np.arange(0, len(t), cfg.polish_stride), len(t) - 1]) for t in ts]
+    sub = _every(ts, cfg.polish_stride)
     K, n = max(len(i) for i in sub) - 1, len(zs)
     h, targets, mask = np.zeros((K, n)), np.zeros((K, n, d)), np.zeros((K, n))
     for i, (z, t, ix) in enumerate(zip(zs, ts, sub)):
@@ -427,7 +433,10 @@ def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], Pt
             Wn = W + frac * step
             cand = DiscreteField(cfg, {**field.arrays, "W": Wn})
             with np.errstate(all="ignore"):
-                errn, Hn, gn = _rollout_sensitivity(cand, starts, h, targets, mask, want_S=it + 1 < cfg.polish)
+                if it + 1 < cfg.polish:
+                    errn, Hn, gn = _rollout_sensitivity(cand, starts, h, targets, mask)
+                else:                  # the last step needs no sensitivities
+                    errn, Hn, gn = _masked_error(cand, starts, h, targets, mask), None, None
             En = errn / nk + alpha * ridge(Wn)
             if math.isfinite(En) and En < E:
                 field, W, E, H, g = cand, Wn, En, Hn, gn
