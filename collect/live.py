@@ -35,8 +35,8 @@ from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
 from sim.boundary import DropLog, Inbox
 from sim.messages import (DEFAULT_ROBOT, EpisodeEvent, Keys, MessageError, RobotState,
                           TwistInFrame, VelocityCommand, WrenchStamped, ee_pose_from_state,
-                          joint_states_from_state, parse_json, topic)
-from sim.transport import ZenohOptions, open_session
+                          joint_states_from_state, topic)
+from sim.transport import ZenohOptions, open_session, query_json
 
 log = logging.getLogger("collect.live")
 IDENTITY_AXES = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -197,12 +197,11 @@ class _Sink:
 
 
 def _query_info(session: Any, keys: Keys, timeout: float = 1.0) -> dict | None:
-    """The served model's info, if a policy answers (collect sits below serve: its own small query)."""
+    """The served model's info, if a policy answers."""
     try:
-        for reply in session.get(keys.policy_info, timeout=timeout):
-            if reply.ok is not None:
-                info = parse_json(reply.ok.payload.to_bytes(), keys.policy_info, max_bytes=1 << 22)
-                return info if isinstance(info, dict) else None
+        return query_json(session, keys.policy_info, timeout)
+    except TimeoutError:
+        return None
     except (MessageError, zenoh.ZError) as e:   # a foreign answer: record without it
         log.info("no usable policy info (%s)", e)
     return None

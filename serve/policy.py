@@ -53,10 +53,9 @@ from sim.messages import (
     MessageError,
     RobotState,
     VelocityCommand,
-    parse_json,
 )
 from sim.supervisor import supervise
-from sim.transport import json_encoding
+from sim.transport import json_encoding, query_json
 
 log = logging.getLogger("serve.policy")
 
@@ -448,13 +447,10 @@ def _mtime(path: Path) -> tuple[int, int] | None:
 def query_info(session: zenoh.Session, robot: str = "panda", timeout: float = 2.0) -> dict:
     """Ask a running policy for ``<robot>/policy/info`` (the first reply)."""
     key = Keys(robot).policy_info
-    for reply in session.get(key, timeout=timeout):
-        if reply.ok is not None:
-            info = parse_json(reply.ok.payload.to_bytes(), key, max_bytes=16 * MAX_PAYLOAD_BYTES)
-            if not isinstance(info, dict):
-                raise MessageError(f"{key}: the answer is not a JSON object")
-            return info
-    raise TimeoutError(f"{key}: no policy answered within {timeout} s")
+    try:
+        return query_json(session, key, timeout)
+    except TimeoutError:
+        raise TimeoutError(f"{key}: no policy answered within {timeout} s") from None
 
 
 def wait_for_policy(session: zenoh.Session, robot: str = "panda", timeout: float = 120.0) -> dict:

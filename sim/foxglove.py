@@ -62,6 +62,7 @@ from sim.boundary import DropLog, Inbox
 from sim.limits import VelocityLimiter, VelocityLimits
 from sim.messages import (
     LOG_TOPIC,
+    MAX_PAYLOAD_BYTES,
     TF_TOPIC,
     FOXGLOVE_TELEOP_SOURCE,
     WORLD_FRAME,
@@ -164,15 +165,16 @@ def task_overlay(task: str | None) -> Overlay:
 
 def policy_info_query(session: Any, keys: Keys, timeout: float = 0.5) -> Callable[[], dict | None]:
     """A poll of the policy's info queryable (``<robot>/policy/info``); None while none answers."""
+    from sim.transport import query_json
+
     def poll() -> dict | None:
         try:
-            for reply in session.get(keys.policy_info, timeout=timeout):
-                if reply.ok is not None:
-                    d = parse_json(reply.ok.payload.to_bytes(), keys.policy_info)
-                    return d if isinstance(d, dict) else None
+            return query_json(session, keys.policy_info, timeout, max_bytes=MAX_PAYLOAD_BYTES)
+        except TimeoutError:
+            return None
         except MessageError as e:
             log.warning("%s", e)
-        except Exception as e:  # no policy, a closed session: nothing to show
+        except Exception as e:  # a closed session: nothing to show
             log.debug("policy info: %s", e)
         return None
     return poll

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import zenoh
 
+from sim.messages import MessageError, parse_json
+
 log = logging.getLogger("sim.transport")
 LOOPBACK = "127.0.0.1"
 DEFAULT_ROUTER_PORT = 7447
@@ -124,6 +126,23 @@ def conf_endpoints(conf: zenoh.Config) -> list[str]:
     import json
 
     return list(json.loads(conf.get_json("connect/endpoints")) or [])
+
+
+ANSWER_MAX_BYTES = 1 << 22        # a queryable's JSON answer (a policy's info is ~3 KB)
+
+
+def query_json(session: zenoh.Session, key: str, timeout: float, max_bytes: int = ANSWER_MAX_BYTES) -> dict:
+    """The first answer to a get on ``key``, a JSON object decoded through ``parse_json``.
+
+    Raises TimeoutError when nothing answers within ``timeout`` s, MessageError for an answer that is
+    not a size-capped JSON object."""
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is not None:
+            answer = parse_json(reply.ok.payload.to_bytes(), key, max_bytes=max_bytes)
+            if not isinstance(answer, dict):
+                raise MessageError(f"{key}: the answer is not a JSON object")
+            return answer
+    raise TimeoutError(f"{key}: nothing answered within {timeout:g} s")
 
 
 def json_encoding(schema_name: str) -> zenoh.Encoding:
