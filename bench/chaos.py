@@ -115,7 +115,7 @@ class Loop:
     procs: dict[str, Proc] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from sim.transport import free_port
+        from sim.bus.transport import free_port
 
         self.port = self.port or free_port()
         ep = ["--mode", "client", "--connect", self.endpoint]
@@ -138,7 +138,7 @@ class Loop:
         return f"tcp/127.0.0.1:{self.port}"
 
     def session(self, **kw):
-        from sim.transport import ZenohOptions, open_session
+        from sim.bus.transport import ZenohOptions, open_session
 
         return open_session(ZenohOptions(mode="client", connect=[self.endpoint], **kw))
 
@@ -224,7 +224,7 @@ def hold_and_recovery(d, fault: float, restart: float | None) -> dict:
 # ---------------------------------------------------------------- scenarios
 def hostile_payloads(tmp: Path, model: Path) -> dict:
     from bench.hostile import payloads
-    from sim.messages import EpisodeEvent, RobotState, VelocityCommand
+    from sim.bus.messages import EpisodeEvent, RobotState, VelocityCommand
 
     z = [0.0] * 9
     templates = {
@@ -329,7 +329,7 @@ def _speed(d) -> np.ndarray:
 
 def _intrude(session, seconds: float = 2.0, source: str = "intruder") -> tuple[float, float]:
     """Publish a well-formed 10 m/s command at ~1 kHz for ``seconds``; returns (start, end) wall times."""
-    from sim.messages import VelocityCommand
+    from sim.bus.messages import VelocityCommand
 
     pub = session.declare_publisher(f"{ROBOT}/cmd/ee_velocity")
     t0 = time.perf_counter()
@@ -341,8 +341,8 @@ def _intrude(session, seconds: float = 2.0, source: str = "intruder") -> tuple[f
 
 
 def authority(tmp: Path, model: Path) -> dict:
-    from sim.messages import VelocityCommand
-    from sim.transport import TransportError, ZenohOptions, open_session
+    from sim.bus.messages import VelocityCommand
+    from sim.bus.transport import TransportError, ZenohOptions, open_session
 
     out: dict[str, Any] = {}
     # 1) a foreign publisher at 10 m/s: alone (the policy killed), then fighting the serving policy
@@ -407,7 +407,7 @@ def ticks_until(loop: Loop) -> np.ndarray:
 
 
 def _free() -> int:
-    from sim.transport import free_port
+    from sim.bus.transport import free_port
 
     return free_port()
 

@@ -42,8 +42,8 @@ class Settings:
 def _part(model: Path, view: bool, s: Settings, tmp: Path, k: int) -> dict:
     from serve.bench import python_process, sim_stats
     from serve.policy import wait_for_policy
+    from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
-    from sim.transport import ZenohOptions, free_port, open_session
 
     port, robot, log = free_port(), "fxbench", tmp / f"ticks{k}.bin"
     policy = python_process("-m", "serve.cli", "start", "--model", str(model), "--robot", robot,
@@ -108,10 +108,10 @@ async def _watch(port: int, sim: subprocess.Popen, s: Settings) -> dict:
 
 def hand_over_us(n: int = 200_000) -> float:
     """What the view costs the tick thread: one ``LiveView.on_tick`` call (µs), on a running view."""
-    from sim.foxglove import FoxgloveSettings, LiveView
-    from sim.messages import Keys
-    from sim.panda import KinematicTwin
-    from sim.transport import ZenohOptions, free_port, open_session
+    from sim.bus.messages import Keys
+    from sim.bus.transport import ZenohOptions, free_port, open_session
+    from sim.faces.foxglove import FoxgloveSettings, LiveView
+    from sim.world.panda import KinematicTwin
 
     twin = KinematicTwin()
     state = twin.panda.state(0)

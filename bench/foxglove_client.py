@@ -3,7 +3,7 @@
 It speaks the protocol itself over the ``websockets`` package (subprotocol ``foxglove.sdk.v1``) and
 decodes what it receives with independent libraries only: protobuf channels with Google's
 ``protobuf`` from the FileDescriptorSet the server advertises, JSON channels with ``json`` checked by
-``jsonschema`` against the advertised schema. Nothing of ours (``sim.messages``, ``foxglove-sdk``)
+``jsonschema`` against the advertised schema. Nothing of ours (``sim.bus.messages``, ``foxglove-sdk``)
 is used on this side, so a test that passes proves the wire, not our encoder read by our decoder.
 
 Protocol facts used (Foxglove ws-protocol spec): text frames are JSON ``{"op": ...}`` (``serverInfo``,

@@ -38,7 +38,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sim.transport import add_zenoh_arguments
+    from sim.bus.transport import add_zenoh_arguments
 
     p = _Parser(prog="collect", description="Record kinesthetic demonstrations of the "
                                 "simulated Panda into MCAP (opens in Foxglove), inspect, repair and export them.")
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
     r.add_argument("--gui", action="store_true", help="open PyBullet's window (watch, or drag the arm)")
     r.add_argument("--pushes", default="none", help="push preset (none, gentle, human, rough) or schedule file")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.add_argument("--from-zenoh", metavar="KEYEXPR", dest="from_zenoh",
                    help="record live zenoh traffic on KEYEXPR instead (e.g. 'panda/**')")
     r.add_argument("--duration", type=float, default=None, metavar="S",
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--robot", default="panda", help="key prefix (default panda)")
-    from sim.foxglove import add_foxglove_argument
+    from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
     add_zenoh_arguments(t)
 
@@ -139,7 +139,7 @@ def _refuse_to_replace(out: Path, overwrite: bool) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from sim.transport import TransportError, options_from_args
+    from sim.bus.transport import TransportError, options_from_args
 
     if args.from_zenoh is None and not args.task:
         raise ValueError("--task is required (or --from-zenoh KEYEXPR)")
@@ -155,15 +155,14 @@ def _record(args: argparse.Namespace) -> int:
             return_large_blocks_to_the_os()
             try:
                 zenoh_options = options_from_args(args)
-                try:
-                    from collect import live      # the zenoh recorders (written with the serve issue)
-                except ImportError as e:
-                    raise RecordingError(f"recording from zenoh is not available here ({e})") from None
                 if args.from_zenoh is not None:
-                    summary = live.record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options)
+                    from collect.live import record_from_zenoh
+
+                    summary = record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options)
                 else:
-                    summary = live.record_teleop(args.out, args.demos, args.rate, args.seed, args.gui,
-                                                 zenoh_options)
+                    from collect.teleop import record_teleop
+
+                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options)
             except TransportError as e:
                 raise RecordingError(str(e)) from None
         else:
@@ -182,7 +181,7 @@ def _teleop(args: argparse.Namespace) -> int:
     import logging
 
     from collect.teleop import teleop
-    from sim.transport import TransportError, options_from_args
+    from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None

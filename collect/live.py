@@ -1,7 +1,7 @@
 """Recording from zenoh: live traffic (``collect record --from-zenoh``) and teleoperation (``--task teleop``).
 
 Both write the same MCAP layout as kinesthetic recordings (:class:`collect.mcap_io.RecordingWriter`,
-schemas from :mod:`sim.messages`), so a served run opens in Foxglove and ``learn fit`` can learn from it:
+schemas from :mod:`sim.bus.messages`), so a served run opens in Foxglove and ``learn fit`` can learn from it:
 
     <robot>/state            -> /<robot>/state (lfd.RobotState) + derived /<robot>/joint_states,
                                 /<robot>/ee_pose, /<robot>/ee_twist (Foxglove's panels)
@@ -15,8 +15,8 @@ keys, malformed or foreign payloads) is counted and skipped, never written.
 
 Episodes are explicit. ``record_from_zenoh`` opens one episode at the first state and closes it when
 the recording stops, unless ``<robot>/episode`` events arrive, which then delimit them.
-``record_teleop`` runs the robot itself (the ``sim run`` node, real time) and records only between
-``start`` and ``end``/``abort`` events that an outside tool publishes on ``<robot>/episode``.
+``collect.teleop.record_teleop`` runs the robot itself and records only between ``start`` and
+``end``/``abort`` events that an outside tool publishes on ``<robot>/episode``.
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ from typing import Any, Callable
 import zenoh
 
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
-from sim.boundary import DropLog, Inbox
-from sim.messages import (DEFAULT_ROBOT, EpisodeEvent, Keys, MessageError, RobotState,
-                          TwistInFrame, VelocityCommand, WrenchStamped, ee_pose_from_state,
-                          joint_states_from_state, topic)
-from sim.transport import ZenohOptions, open_session, query_json
+from sim.bus.boundary import DropLog, Inbox
+from sim.bus.messages import (DEFAULT_ROBOT, EpisodeEvent, Keys, MessageError, RobotState,
+                              TwistInFrame, VelocityCommand, WrenchStamped, ee_pose_from_state,
+                              joint_states_from_state, topic)
+from sim.bus.transport import ZenohOptions, open_session, query_json
 
 log = logging.getLogger("collect.live")
 IDENTITY_AXES = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -265,15 +265,3 @@ def _first_state(sample: zenoh.Sample, keys: Keys) -> RobotState | None:
         return RobotState.decode(sample.payload.to_bytes(), key)
     except MessageError:
         return None
-
-
-def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
-                  zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
-                  duration: float | None = None, task: str | None = None):
-    """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
-    ``demos`` episodes delimited by ``<robot>/episode`` events (or ``<robot>/episode/control``
-    requests), sampling states at ``rate`` Hz: :func:`collect.teleop.teleop` without the keyboard."""
-    from collect.teleop import teleop
-
-    return teleop(out, task=task, gui=gui, rate=rate, seed=seed, robot=robot, zenoh_options=zenoh_options,
-                  keyboard=False, demos=demos, duration=duration)

@@ -1,7 +1,7 @@
 """Writing recordings: a thin, crash-safe layer over ``mcap.writer.Writer``.
 
 A recording is an MCAP file with JSON messages (``json`` message encoding, ``jsonschema`` schema
-encoding). Every schema comes from :mod:`sim.messages` (one schema, one place), so the file opens in
+encoding). Every schema comes from :mod:`sim.bus.messages` (one schema, one place), so the file opens in
 Foxglove and its payloads are the zenoh payloads of the matching keys. What makes a file *ours*:
 
 * a metadata record ``lfd.run`` (:class:`RunMetadata`: task, kind, task frame, plane, target, rate,
@@ -30,7 +30,7 @@ from typing import Any, BinaryIO
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from sim.messages import (
+from sim.bus.messages import (
     EPISODES_TOPIC,
     LOG_TOPIC,
     TF_TOPIC,

@@ -43,7 +43,7 @@ from collect.mcap_io import (
     RecordingError,
     RunMetadata,
 )
-from sim.messages import (
+from sim.bus.messages import (
     EPISODES_TOPIC,
     EpisodeEvent,
     Keys,

@@ -1,7 +1,7 @@
 """``collect record``: kinesthetic teaching of the simulated Panda, recorded to MCAP.
 
 For each demonstration the arm is put at the teacher's start pose and switched to teaching mode
-(compliant, gravity-compensated); the scripted hand (:class:`sim.teacher.Teacher`) pulls the end
+(compliant, gravity-compensated); the scripted hand (:class:`sim.world.teacher.Teacher`) pulls the end
 effector along the task's reference path with a spring-damper force, while scripted pushes
 (``--pushes``) may hit it. Physics runs at 1 kHz; every ``1/rate`` s the recorder stores what the arm
 actually did and the forces on it:
@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -50,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
-from sim.messages import (
+from sim.bus.messages import (
     TF_TOPIC,
     Keys,
     RobotState,
@@ -62,12 +63,11 @@ from sim.messages import (
     joint_states_from_state,
     topic,
 )
-from sim.control import TeachingController
-from sim.progress import Progress
-from sim.pushes import schedule as push_schedule
-from sim.tasks import get_task
-from sim.teacher import Teacher
-from sim.world import World
+from sim.world.control import TeachingController
+from sim.world.pushes import schedule as push_schedule
+from sim.world.scene import World
+from sim.world.tasks import get_task
+from sim.world.teacher import Teacher
 
 PHYSICS_DT = 1e-3
 PHYSICS_RATE = 1000.0
@@ -145,21 +145,24 @@ def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 
                "tf_rate_hz": PHYSICS_RATE / sample_every / tf_every,
                "demos_requested": demos})
     wall0 = time.perf_counter()
-    total = sum(int(th.duration / PHYSICS_DT) // sample_every + 1 for th in teachers)
     complete, aborted, interrupted, recorded_s = 0, 0, False, 0.0
     with _stop_on_signals() as stop, World(gui=gui, dt=PHYSICS_DT, seed=seed) as world, \
-            RecordingWriter(out, run) as writer, Progress(total, f"record {spec.name}", enabled=progress) as bar:
+            RecordingWriter(out, run) as writer:
         session = _Session(world, TeachingController(world.panda, orientation=spec.orientation), writer, plan,
-                           bar, sample_every, control_every, tf_every, stop)
+                           sample_every, control_every, tf_every, stop)
         if gui:
             _decorate(world, spec, paths)
         setup_s = time.perf_counter() - wall0
         writer.log(0.0, "info", f"recording {demos} demo(s) of {spec.name} ({spec.kind}), pushes {pushes}, seed {seed}")
         try:
             for i, teacher in enumerate(teachers):
-                recorded_s += session.teach(i, teacher, spec.orientation, label=f"demo {i + 1}/{demos}",
+                recorded_s += session.teach(i, teacher, spec.orientation,
                                             settings=_teacher_settings(teacher, paths[i]))
                 complete += 1
+                if progress:       # a line per demo: it shows the run is alive and how fast it goes
+                    wall = time.perf_counter() - wall0
+                    print(f"record {spec.name}: demo {complete}/{demos}, {recorded_s:.1f} s recorded "
+                          f"({recorded_s / max(wall, 1e-9):.1f}x real time)", file=sys.stderr, flush=True)
         except KeyboardInterrupt:     # raised by teach() at a safe point when a stop was requested
             interrupted = True
             if writer.open_episode is not None:
@@ -177,17 +180,17 @@ def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 
 class _Session:
     """One recording in progress: the world, the teaching controller, the file, the push plan."""
 
-    def __init__(self, world, controller, writer: RecordingWriter, plan, bar: Progress,
+    def __init__(self, world, controller, writer: RecordingWriter, plan,
                  sample_every: int, control_every: int, tf_every: int, stop: "_StopRequest"):
         self.world, self.panda, self.controller = world, world.panda, controller
-        self.writer, self.plan, self.bar = writer, plan, bar
+        self.writer, self.plan = writer, plan
         self.sample_every, self.control_every, self.tf_every = sample_every, control_every, tf_every
         self.ch = _Channels(writer.keys)
         self.stop = stop
         self.seq = 0                        # sample counter over the whole recording (RobotState.seq)
         self.pushes_seen: list[str] = []
 
-    def teach(self, index: int, teacher, orientation: np.ndarray, label: str, settings: dict) -> float:
+    def teach(self, index: int, teacher, orientation: np.ndarray, settings: dict) -> float:
         """Record one demonstration as episode ``index``; returns its recorded duration (s)."""
         world, panda, w = self.world, self.panda, self.writer
         panda.reset_to_ee(teacher.start, orientation)
@@ -226,7 +229,6 @@ class _Session:
                 _sample(w, self.ch, state, f_hand, f_push if (push_on or push_was_on) else None, push_label, links)
                 self._log_new_pushes(labels)
                 push_was_on, last_sample_t, self.seq = push_on, world.t, self.seq + 1
-                self.bar.update(1, postfix=label)
             # PyBullet forgets torques and forces after one step: held ones are re-sent every step
             if control:
                 panda.apply_torques(tau)

@@ -19,7 +19,7 @@ from mcap.writer import CompressionType, Writer
 from collect.mcap_io import (CHUNK_SIZE, EPISODE_METADATA, RUN_METADATA, EpisodeMetadata, RecordingError,
                              software_version, to_ns)
 from collect.reader import Recording, Scan, recording_from_scan, scan_file
-from sim.messages import EPISODES_TOPIC, EpisodeEvent
+from sim.bus.messages import EPISODES_TOPIC, EpisodeEvent
 
 CLOSE_NOTE = "closed by collect repair: the recording ended inside this episode"
 

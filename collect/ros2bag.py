@@ -27,7 +27,7 @@ default ``/episodes`` when present), else at pauses longer than ``gap`` seconds,
 Times are the header stamps (the bag's receive times when stamps are zero). Task frame and target
 are chosen as for our recordings: the ``lfd.run`` metadata's when the bag carries it, otherwise the
 pose's own frame, 3-D, target left to ``learn fit`` (the mean of the end points). Every CDR message
-passes :func:`sim.ros2.decode` and the range-checked readers; a bad bag is one line naming it.
+passes :func:`sim.bus.ros2.decode` and the range-checked readers; a bad bag is one line naming it.
 """
 
 from __future__ import annotations
@@ -43,9 +43,8 @@ import numpy as np
 from collect.export import DemoArrays
 from collect.mcap_io import RUN_METADATA, RecordingError, RunMetadata
 from collect.reader import scan_file
-from sim import ros2
-from sim.errors import first_line
-from sim.messages import (
+from sim.bus import ros2
+from sim.bus.messages import (
     EE_FRAME,
     EPISODE_EVENTS,
     EpisodeEvent,
@@ -59,6 +58,7 @@ from sim.messages import (
     string,
     unstamp,
 )
+from sim.errors import first_line
 
 EXPORTED_TYPES = {
     "foxglove.JointStates": ros2.JOINT_STATE,

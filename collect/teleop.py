@@ -41,10 +41,10 @@ import numpy as np
 
 from collect.live import IDENTITY_AXES, NOMINAL_RATE
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
-from sim.boundary import DropLog
-from sim.limits import VelocityLimits
-from sim.messages import DEFAULT_ROBOT, KEYBOARD_SOURCE as SOURCE, EpisodeControl, Keys, PushRequest, VelocityCommand
-from sim.transport import ZenohOptions, open_session
+from sim.bus.boundary import DropLog
+from sim.bus.limits import VelocityLimits
+from sim.bus.messages import DEFAULT_ROBOT, KEYBOARD_SOURCE as SOURCE, EpisodeControl, Keys, PushRequest, VelocityCommand
+from sim.bus.transport import ZenohOptions, open_session
 
 log = logging.getLogger("collect.teleop")
 READ_BYTES = 64              # per read of the terminal: a paste of a novel is read in small bites
@@ -242,7 +242,7 @@ class TeleopSummary:
 def _run_metadata(task: str | None, every: int, seed: int, robot: str, extra: dict) -> RunMetadata:
     spec = None
     if task is not None:
-        from sim.tasks import get_task
+        from sim.world.tasks import get_task
         spec = get_task(task)
     return RunMetadata(task=spec.name if spec else "teleop", kind=spec.kind if spec else "discrete",
                        frame_origin=(spec.origin.tolist() if spec else [0.0, 0.0, 0.0]),
@@ -303,7 +303,7 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             view = None
             try:
                 if foxglove is not None:
-                    from sim.foxglove import FoxgloveSettings, LiveView, policy_info_query, task_overlay
+                    from sim.faces.foxglove import FoxgloveSettings, LiveView, policy_info_query, task_overlay
 
                     ov = task_overlay(task)
                     ov.recording = lambda: recorder.recording
@@ -447,3 +447,13 @@ def _keyboard_loop(term: Terminal, status: StatusLine, session, keys: Keys, reco
         return False
     finally:
         cmd_pub.undeclare()
+
+
+def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
+                  zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
+                  duration: float | None = None, task: str | None = None):
+    """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
+    ``demos`` episodes delimited by ``<robot>/episode`` events (or ``<robot>/episode/control``
+    requests), sampling states at ``rate`` Hz: :func:`collect.teleop.teleop` without the keyboard."""
+    return teleop(out, task=task, gui=gui, rate=rate, seed=seed, robot=robot, zenoh_options=zenoh_options,
+                  keyboard=False, demos=demos, duration=duration)

@@ -32,9 +32,9 @@ import zenoh
 
 from collect.live import _Sink
 from collect.mcap_io import RecordingWriter
-from sim.boundary import DropLog, Inbox
-from sim.messages import (TF_TOPIC, EpisodeControl, EpisodeEvent, Keys, MessageError, RobotState,
-                          VelocityCommand, WrenchStamped, frame_transform, frame_transforms)
+from sim.bus.boundary import DropLog, Inbox
+from sim.bus.messages import (TF_TOPIC, EpisodeControl, EpisodeEvent, Keys, MessageError, RobotState,
+                              VelocityCommand, WrenchStamped, frame_transform, frame_transforms)
 from sim.supervisor import supervise
 
 log = logging.getLogger("collect.teleop")
@@ -163,7 +163,7 @@ class TeleopRecorder:
                          WrenchStamped(t=state.t, force=push.tolist(), source="push", label="push"), state.t)
         if (state.seq // self.every) % self._tf_every == 0:
             if self._twin is None:        # after the robot's first state: see LiveView._twin_of
-                from sim.panda import KinematicTwin
+                from sim.world.panda import KinematicTwin
                 self._twin = KinematicTwin()
             links = self._twin.transforms(self._twin.poses(state.q))
             self.w.write(TF_TOPIC, "foxglove.FrameTransforms",

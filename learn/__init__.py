@@ -10,7 +10,9 @@ The Python API every later stage uses::
 Importing this package does not import torch; fitting does.
 """
 
-from learn.data import Demos, DemoError, load_demos
+from learn.data import load_demos
+
+from learn.demos import Demos, DemoError
 from learn.fit import fit
 from learn.modelfile import ModelFileError
 from learn.motion import LearnedMotion

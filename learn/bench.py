@@ -23,8 +23,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from learn.metrics import PROTOCOL, discrete_metrics, periodic_metrics
+from learn.progress import Progress
 from learn.rollout import task_velocity
-from sim.progress import Progress
 
 QUERY_CALLS = 2000
 # mean SEA mm², Vrmse mm/s, DTWD mm of other methods on protocol lasa-v1 (figures quoted in issue 2)
@@ -86,7 +86,8 @@ def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/r
     ``train_demos``: fit on these demos only and score the others (held out); default all 7 train
     and all 7 are scored. Written to ``<name>.json/.md`` (default ``lasa`` or ``lasa_heldout``).
     """
-    from learn.data import Demos, lasa_shapes, load_lasa
+    from learn.data import lasa_shapes, load_lasa
+    from learn.demos import Demos
     from learn.fit import fit
 
     shapes = list(shapes) if shapes else lasa_shapes()

@@ -20,9 +20,9 @@ import os
 import sys
 from pathlib import Path
 
-from learn.data import DemoError
+from learn.demos import DemoError
+from learn.errors import first_line
 from learn.modelfile import ModelFileError
-from sim.errors import first_line
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 # the names of learn.train.PRESETS, spelled here so that parsing arguments does not import torch
@@ -86,7 +86,7 @@ def fit_table(motion, model_path: str) -> str:
 
 def subsample(demos, k: int):
     """Every ``k``-th sample of each demo, end point kept (quick looks and tests)."""
-    from learn.data import Demos
+    from learn.demos import Demos
 
     if k < 1:
         raise UsageError("--subsample must be >= 1")

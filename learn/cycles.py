@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from learn.data import Demos, validate
+from learn.demos import Demos, validate
 
 CYCLES = ("ellipse", "bean", "square", "horseshoe")
 

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cycle", default="bean", help="synthetic cycle: ellipse, bean, square")
     p.add_argument("--iterations", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
-    from learn.data import DemoError
+    from learn.demos import DemoError
     try:
         path = run_demo(Path(a.out), a.shape, a.cycle, a.iterations)
     except (DemoError, OSError) as e:

@@ -301,7 +301,7 @@ def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, 
     """L-BFGS on mean max(cos(∇V, v) + m, 0)² + λ|a|² over a (analytic gradient)."""
     from scipy.optimize import minimize
 
-    from sim.progress import Progress
+    from learn.progress import Progress
 
     rr = (X * X).sum(1)
     r = np.sqrt(rr)

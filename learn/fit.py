@@ -18,22 +18,29 @@ import json
 import math
 import sys
 from dataclasses import replace
+from importlib import metadata
 from typing import Any
 
 import numpy as np
 
-from learn.data import KINDS, DemoError, Demos, validate
+from learn.demos import KINDS, DemoError, Demos, validate
 from learn.metrics import demo_cycle, demo_period, discrete_metrics, periodic_metrics
 from learn.motion import LearnedMotion, TaskFrame
 from learn.rollout import task_velocity
-from sim.version import PACKAGE, package_version
 
 TARGET_SPREAD_WARN = 0.05     # warn when demo end points spread more than 5% of the scale
 _MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
+PACKAGE = "lfd-panda"
+
+
 def software_version() -> str:
-    return package_version() or "unknown"
+    """The installed version of this software, recorded in every model file."""
+    try:
+        return metadata.version(PACKAGE)
+    except metadata.PackageNotFoundError:      # a source tree that is not installed
+        return "unknown"
 
 
 def units_of(demos_meta: dict[str, Any]) -> str | None:

@@ -67,7 +67,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 import torch
 
-from learn.data import DemoError
+from learn.demos import DemoError
 from learn.metrics import demo_cycle, interior_point
 from learn.train import TrainSettings, optimise, set_seed
 

@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from learn.data import Demos
+from learn.demos import Demos
 from learn.motion import LearnedMotion
 from learn.rollout import reproduce_all, task_velocity
 

@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from learn import modelfile
+import learn.modelfile as modelfile
+from learn.errors import first_line
 from learn.modelfile import MAX_FILE_BYTES, ModelFileError
 from learn.motion import LearnedMotion, TaskFrame
-from sim.errors import first_line
 
 FORMAT = "lfd-motion"
 SCHEMA = 2

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
 
-from sim.progress import Progress
+from learn.progress import Progress
 
 if TYPE_CHECKING:
     import torch

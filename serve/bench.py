@@ -63,7 +63,7 @@ class BenchSettings:
 
 def _message_sizes() -> tuple[int, int]:
     """Byte sizes of a real state (7 joints) and of a command."""
-    from sim.messages import RobotState, VelocityCommand
+    from sim.bus.messages import RobotState, VelocityCommand
 
     rng = np.random.default_rng(0)
     r = lambda n: rng.normal(size=n).tolist()  # noqa: E731
@@ -84,7 +84,7 @@ def percentiles_ms(lat_s: np.ndarray) -> dict:
 
 # ---------------------------------------------------------------- roles (separate processes)
 def _echo(args: argparse.Namespace) -> None:
-    from sim.transport import ZenohOptions, open_session
+    from sim.bus.transport import ZenohOptions, open_session
 
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -114,8 +114,8 @@ def _echo(args: argparse.Namespace) -> None:
 
 
 def _ping(args: argparse.Namespace) -> None:
-    from sim.node import Pacer
-    from sim.transport import ZenohOptions, open_session
+    from sim.bus.transport import ZenohOptions, open_session
+    from sim.pacer import Pacer
 
     n = int(round((args.duration + args.warmup) * args.rate))
     sent = np.full(n, np.nan)
@@ -160,7 +160,7 @@ class _Topology:
     reach in peer mode); ``endpoint``: where the test's own session connects."""
 
     def __init__(self, name: str):
-        from sim.transport import free_port
+        from sim.bus.transport import free_port
 
         self.name, self.port = name, free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -251,8 +251,8 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     """One closed-loop run. ``ros_rate``: the robot is a ROS 2 node too, publishing at that rate (to a
     subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's."""
     from serve.policy import query_info, wait_for_policy
+    from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
-    from sim.transport import ZenohOptions, free_port, open_session
 
     robot = "bench"
     log = tmp / f"ticks-{topology}.bin"

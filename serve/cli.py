@@ -18,11 +18,11 @@ import threading
 from pathlib import Path
 
 from serve.swap import SwapSettings
+from sim.bus.limits import VelocityLimits
+from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
+from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
-from sim.foxglove import add_foxglove_argument
-from sim.limits import VelocityLimits
-from sim.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
-from sim.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
+from sim.faces.foxglove import add_foxglove_argument
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,7 +115,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         face = None
         if args.ros2:
             from serve.ros2_face import PolicyRosFace, PolicyRosSettings
-            from sim.rmw_zenoh import domain_id
+            from sim.bus.rmw_zenoh import domain_id
 
             face = PolicyRosFace(PolicyRosSettings(domain=domain_id(args.ros_domain), pose_topic=args.pose_topic,
                                                    cmd_topic=args.cmd_topic, frame=args.frame, node=args.ros_node),

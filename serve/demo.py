@@ -62,7 +62,7 @@ def serve_closed_loop(model: Path, task: str, seconds: float, out_mcap: Path, ti
     """``serve start`` + ``sim run --lockstep`` as processes on loopback; the run recorded to MCAP."""
     from collect.live import record_from_zenoh
     from serve.policy import wait_for_policy
-    from sim.transport import ZenohOptions, free_port, open_session
+    from sim.bus.transport import ZenohOptions, free_port, open_session
 
     port, robot = free_port(), "panda"
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")

@@ -1,6 +1,6 @@
 """``serve start --foxglove [HOST:]PORT``: the live view of a served run, with what the model knows.
 
-The view (:class:`sim.foxglove.LiveView`) follows the robot over zenoh (``<robot>/state``,
+The view (:class:`sim.faces.foxglove.LiveView`) follows the robot over zenoh (``<robot>/state``,
 ``<robot>/wrench/external``: newest-only, decoded at the view's rate) and draws, besides the arm,
 the served model's target or learned limit cycle; ``/panda/metrics`` carries V(x) of the model
 being served (read at each frame, so a model swap shows at once) and the distance to the target or
@@ -14,8 +14,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.foxglove import FoxgloveSettings, LiveView, Overlay
-from sim.limits import VelocityLimits
+from sim.bus.limits import VelocityLimits
+from sim.faces.foxglove import FoxgloveSettings, LiveView, Overlay
 
 def cycle_in_world(motion: Any) -> np.ndarray:
     """The learned limit cycle of periodic ``motion`` (N, 3) in world coordinates."""

@@ -1,11 +1,11 @@
 """The policy node: robot state in, bounded end-effector velocity out, over zenoh.
 
 On each ``<robot>/state`` the node evaluates the learned motion at the end-effector position, bounds
-it (:mod:`sim.limits`) and publishes a ``lfd.VelocityCommand`` carrying the state's ``seq`` on
+it (:mod:`sim.bus.limits`) and publishes a ``lfd.VelocityCommand`` carrying the state's ``seq`` on
 ``<robot>/cmd/ee_velocity``. Around that one hot path:
 
 - **threads, not callbacks** (DESIGN §5): zenoh callbacks only queue the sample in a size-capped,
-  bounded :class:`~sim.boundary.Inbox`; the control worker decodes, computes and publishes. Stale
+  bounded :class:`~sim.bus.boundary.Inbox`; the control worker decodes, computes and publishes. Stale
   states (more than one queued) are skipped so the answer always goes to the newest state.
 - **no silent death**: the control loop runs supervised (:mod:`sim.supervisor`): an exception is
   logged with its traceback and the loop restarts; a loop that keeps dying stops the node, and
@@ -43,9 +43,9 @@ import numpy as np
 import zenoh
 
 from serve.swap import ModelLoader, SwapRefused, SwapSettings, load_servable, path_from_payload
-from sim.boundary import DropLog, Inbox, NameBook
-from sim.limits import VelocityLimiter, VelocityLimits
-from sim.messages import (
+from sim.bus.boundary import DropLog, Inbox, NameBook
+from sim.bus.limits import VelocityLimiter, VelocityLimits
+from sim.bus.messages import (
     MAX_PAYLOAD_BYTES,
     WORLD_FRAME,
     ForeignMessage,
@@ -54,8 +54,8 @@ from sim.messages import (
     RobotState,
     VelocityCommand,
 )
+from sim.bus.transport import json_encoding, query_json
 from sim.supervisor import supervise
-from sim.transport import json_encoding, query_json
 
 log = logging.getLogger("serve.policy")
 

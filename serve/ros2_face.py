@@ -2,7 +2,7 @@
 
 An adapter for :class:`serve.policy.PolicyNode`, not a second policy: it subscribes to the robot's
 end-effector pose (``geometry_msgs/msg/PoseStamped``, default ``/<robot>/ee_pose``), hands each
-sample to the node's size-capped inbox, turns it into the :class:`~sim.messages.RobotState` the hot
+sample to the node's size-capped inbox, turns it into the :class:`~sim.bus.messages.RobotState` the hot
 path evaluates, and publishes the node's bounded commands as ``geometry_msgs/msg/TwistStamped``
 (default ``/<robot>/cmd/ee_velocity``). Limits, watchdog (zero twists when poses stop), model swaps
 and ``<robot>/policy/info`` (zenoh queryable, ``serve info``) are the node's own.
@@ -21,9 +21,9 @@ from typing import Any, Callable
 
 import zenoh
 
-from sim import ros2
-from sim.messages import WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
-from sim.rmw_zenoh import RosNode, check_node_name, check_topic, take
+from sim.bus import ros2
+from sim.bus.messages import WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
+from sim.bus.rmw_zenoh import RosNode, check_node_name, check_topic, take
 
 STAMPS_KEPT = 256       # poses whose exact stamps a command (or the watchdog's zero) may echo
 

@@ -2,7 +2,7 @@
 
 No registry here ships ``zenohd``; a Python session in router mode routes the same protocol. By
 default it listens on ``tcp/127.0.0.1:7447`` only — where every node looks when given no
-``--connect`` (see :mod:`sim.transport`). ``--listen tcp/0.0.0.0:7447`` opens it to the network
+``--connect`` (see :mod:`sim.bus.transport`). ``--listen tcp/0.0.0.0:7447`` opens it to the network
 (pair that with a ``--config`` carrying TLS / access control).
 """
 
@@ -12,7 +12,7 @@ import json
 import logging
 import threading
 
-from sim.transport import ZenohOptions, open_session, zenoh_config
+from sim.bus.transport import ZenohOptions, open_session, zenoh_config
 
 log = logging.getLogger("serve.router")
 

@@ -16,11 +16,11 @@ import sys
 import threading
 from pathlib import Path
 
+from sim.bus.limits import VelocityLimits
+from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
+from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
-from sim.foxglove import add_foxglove_argument
-from sim.limits import VelocityLimits
-from sim.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
-from sim.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
+from sim.faces.foxglove import add_foxglove_argument
 
 
 def _position(text: str) -> tuple[float, float, float]:
@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="sim: %(levelname)s: %(message)s", stream=sys.stderr)
-    from sim.node import FaceDied, NodeSettings, run_node
+    from sim.faces import FaceDied
+    from sim.node import NodeSettings, run_node
     from sim.process import return_large_blocks_to_the_os
 
     return_large_blocks_to_the_os()
@@ -114,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     ros = None
     if args.ros2:
-        from sim.rmw_zenoh import domain_id
-        from sim.ros2_face import Ros2Settings
+        from sim.bus.rmw_zenoh import domain_id
+        from sim.faces.ros2 import Ros2Settings, robot_ros_face
 
         try:
             ros = Ros2Settings(domain=domain_id(args.ros_domain), rate=args.ros_rate, node=args.ros_node,
@@ -131,10 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                             stiffness=args.stiffness,
                             gui=args.gui, tick_log=args.tick_log, limits=limits,
                             accept_sources=tuple(args.accept_source), max_payload=args.max_payload,
-                            teach_when_idle=args.teach, ros2=ros)
-    faces = []
+                            teach_when_idle=args.teach)
+    faces = [] if ros is None else [robot_ros_face(ros)]
     if args.foxglove is not None:
-        from sim.foxglove import robot_face, task_overlay
+        from sim.faces.foxglove import robot_face, task_overlay
         faces.append(robot_face(args.foxglove, task_overlay(args.task), limits))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -23,20 +23,20 @@ Two clocks:
   benchmarks. Command age is measured in simulation time.
 
 Command authority (DESIGN §6): whatever publishes on the command key, the robot bounds what it
-applies with its own speed and acceleration limits (:mod:`sim.limits`, the policy's defaults), can be
+applies with its own speed and acceleration limits (:mod:`sim.bus.limits`, the policy's defaults), can be
 told which ``source`` names it obeys (``accept_sources``; the name is self-declared — access control
 proper is zenoh's, ``--config``), and warns when a second source appears.
 
-zenoh callbacks only enqueue (a size-capped, bounded :class:`~sim.boundary.Inbox`): decoding and
+zenoh callbacks only enqueue (a size-capped, bounded :class:`~sim.bus.boundary.Inbox`): decoding and
 control happen in the tick loop (DESIGN §5); every refused command is counted and logged, throttled.
 Teleoperation (issue 8): ``teach_when_idle`` puts the arm in gravity-compensated teaching mode
-(:class:`~sim.control.TeachingController`) whenever no fresh command is in force, so a person can
+(:class:`~sim.world.control.TeachingController`) whenever no fresh command is in force, so a person can
 drag it (PyBullet's mouse picking with ``--gui``); a command takes over again from where the arm was
 left. ``<robot>/cmd/push`` (``lfd.PushRequest``, bounded when decoded) applies a push now, on top of
 the scripted ones.
 
 Faces (:class:`Face`) are adapters at the edge — a Foxglove live view, the ROS 2 node of
-:mod:`sim.ros2_face` (``sim run --ros2``), a recorder: each gets every state as it is published
+:mod:`sim.faces.ros2` (``sim run --ros2``), a recorder: each gets every state as it is published
 through ``on_tick``, in the tick thread, and must only hand it over (O(1)), doing its work in its own
 threads; commands it takes in come back through the command key above, like any other.
 A liveliness token ``<robot>/alive`` says the robot is up. ``tick_log`` streams one row per tick to
@@ -53,20 +53,19 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import zenoh
 
-from sim.boundary import DropLog, Inbox, NameBook
-from sim.limits import VelocityLimiter, VelocityLimits
-from sim.messages import (MAX_PAYLOAD_BYTES, TELEOP_SOURCES, Keys, MessageError, PushRequest, RobotState,
-                          VelocityCommand, WrenchStamped)
+from sim.bus.boundary import DropLog, Inbox, NameBook
+from sim.bus.limits import VelocityLimiter, VelocityLimits
+from sim.bus.messages import (MAX_PAYLOAD_BYTES, TELEOP_SOURCES, Keys, MessageError, PushRequest,
+                              VelocityCommand, WrenchStamped)
+from sim.bus.transport import json_encoding
+from sim.faces import Face, FaceDied, FaceFactory
+from sim.pacer import Pacer
 from sim.ticklog import TickLogWriter
-from sim.transport import json_encoding
-
-if TYPE_CHECKING:
-    from sim.ros2_face import Ros2Settings
 
 log = logging.getLogger("sim.node")
 ANSWER_HORIZON = 1024        # ticks an answer may take before its state counts as lost
@@ -99,25 +98,6 @@ class NodeSettings:
     accept_sources: tuple[str, ...] = ()         # obey only these command sources (empty: any)
     max_payload: int = MAX_PAYLOAD_BYTES         # bytes; larger commands are dropped unread
     teach_when_idle: bool = False                # no fresh command: compliant teaching mode, not a stiff hold
-    ros2: "Ros2Settings | None" = None           # also a ROS 2 node (sim.ros2_face); None: JSON only
-
-
-class Pacer:
-    """Sleeps to a fixed period on the wall clock; resynchronises after a long stall (no burst)."""
-
-    def __init__(self, period: float, max_behind: float = 0.05):
-        self.period, self.max_behind = period, max_behind
-        self.next = time.perf_counter()
-        self.overruns = 0
-
-    def wait(self) -> None:
-        self.next += self.period
-        delay = self.next - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        elif -delay > self.max_behind:
-            self.overruns += 1
-            self.next = time.perf_counter()
 
 
 @dataclass
@@ -220,9 +200,9 @@ class RobotNode:
     """The robot on an open zenoh session. ``run(stop)`` ticks until the duration or ``stop``."""
 
     def __init__(self, session: zenoh.Session, settings: NodeSettings):
-        from sim.control import CartesianImpedanceController, TeachingController
-        from sim.pushes import LivePushes, schedule
-        from sim.world import World
+        from sim.world.control import CartesianImpedanceController, TeachingController
+        from sim.world.pushes import LivePushes, schedule
+        from sim.world.scene import World
 
         self.session, self.settings = session, settings
         self.keys = Keys(settings.robot)
@@ -254,7 +234,7 @@ class RobotNode:
         s = self.settings
         position, plane = None, None
         if s.task is not None:
-            from sim.tasks import get_task
+            from sim.world.tasks import get_task
 
             task = get_task(s.task)
             position = np.asarray(task.start_poses(1, self.world.rng)[0], dtype=float)
@@ -266,7 +246,7 @@ class RobotNode:
     def _decorate(self) -> None:
         """GUI: the task's target and reference path, and where to grab the arm."""
         if self.settings.task is not None:
-            from sim.tasks import get_task
+            from sim.world.tasks import get_task
 
             task = get_task(self.settings.task)
             self.world.set_marker("target", task.target, 0.015, (0.9, 0.15, 0.15, 0.9))
@@ -513,42 +493,17 @@ class RobotNode:
             pub.put(payload)                 # the state (or its answer) may have been dropped
 
 
-class Face(Protocol):
-    """An adapter at the edge (a live view, a ROS 2 node, a recorder) fed with every state of a node.
-
-    A face that answers states itself (the ROS 2 one) may also have ``listening() -> bool``: lockstep
-    then waits for it as for a subscriber of the JSON states."""
-
-    def on_tick(self, state: RobotState, push: np.ndarray) -> None:
-        """Called in the tick thread as each state is published: hand over, O(1), never block."""
-
-    def close(self) -> None: ...
-
-
-FaceFactory = Callable[[zenoh.Session, RobotNode], Face]
-
-
-class FaceDied(RuntimeError):
-    """A face's worker kept dying, so the robot stopped (the message says which and why)."""
-
-
 def run_node(settings: NodeSettings, session_factory: Any, stop: threading.Event,
              faces: Sequence[FaceFactory] = ()) -> dict:
-    """Open a session, run the robot until done or ``stop``; ``faces`` are attached to it meanwhile,
-    and with ``settings.ros2`` the ROS 2 face too (its statistics under ``"ros2"``). A face that keeps
-    dying stops the robot: :class:`FaceDied`."""
+    """Open a session, run the robot until done or ``stop``; ``faces`` are attached to it meanwhile (a
+    face with ``stats()`` reports under its ``name``). A face that keeps dying stops the robot:
+    :class:`~sim.faces.FaceDied`."""
     with session_factory() as session:
         node = RobotNode(session, settings)
         opened: list[Face] = []
         try:
             for make in faces:
-                opened.append(make(session, node))
-            if settings.ros2 is not None:
-                from sim.ros2_face import RobotRosFace
-
-                every_tick = settings.lockstep or settings.ros2.rate * settings.dt >= 1.0 - 1e-9
-                opened.append(RobotRosFace(session, node.keys, settings.ros2, node.drops, settings.max_payload,
-                                           every_tick=every_tick).start(on_fatal=lambda _: stop.set()))
+                opened.append(make(session, node, stop))
             stats = node.run(stop, faces=opened)
         finally:
             for f in reversed(opened):
@@ -556,7 +511,7 @@ def run_node(settings: NodeSettings, session_factory: Any, stop: threading.Event
             node.world.close()
         for f in opened:
             if hasattr(f, "stats"):
-                stats["ros2"] = f.stats()
+                stats[getattr(f, "name", type(f).__name__)] = f.stats()
             if getattr(f, "fatal", None):
                 raise FaceDied(f.fatal)
         return stats

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim import ros2
-from sim.messages import Keys, VelocityCommand
-from sim.rmw_zenoh import RosNode
+from sim.bus import ros2
+from sim.bus.messages import Keys, VelocityCommand
+from sim.bus.rmw_zenoh import RosNode
+from sim.bus.transport import TransportError, ZenohOptions, free_port, open_session
 from sim.ticklog import read_tick_log
-from sim.transport import TransportError, ZenohOptions, free_port, open_session
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "access-control"
 

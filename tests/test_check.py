@@ -4,7 +4,8 @@ import numpy as np
 
 from learn.check import check
 from learn.cycles import make_cycle_demos
-from learn.data import Demos, load_lasa
+from learn.data import load_lasa
+from learn.demos import Demos
 from learn.fit import fit
 from learn.motion import LearnedMotion
 from learn.train import preset

@@ -16,9 +16,9 @@ import pytest
 from learn import Demos, fit, save_model
 from learn.fit import learned_cycle
 from learn.train import PRESETS
-from sim.tasks import get_task
+from sim.bus.transport import free_port
 from sim.ticklog import read_tick_log
-from sim.transport import free_port
+from sim.world.tasks import get_task
 
 TOL = 5e-3   # m
 

@@ -65,7 +65,9 @@ def test_a_wrong_option_would_be_caught(scripts):
 
 def test_dockerfile_installs_every_package(scripts):
     text = (ROOT / "Dockerfile").read_text()
-    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = [pattern.rstrip("*") for pattern in include]      # "sim*": sim and its sub-packages
+    assert set(packages) == {"sim", "collect", "learn", "serve"}
     for pkg in packages:
         assert re.search(rf"^COPY {pkg} \./{pkg}$", text, re.M), f"Dockerfile does not copy {pkg}"
     assert "pip install --no-cache-dir ." in text and "torch==2.13.0" in text

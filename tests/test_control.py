@@ -1,11 +1,11 @@
-"""sim.control: teaching mode yields and holds; the impedance controller tracks velocity, holds, respects limits."""
+"""sim.world.control: teaching mode yields and holds; the impedance controller tracks velocity, holds, respects limits."""
 
 import numpy as np
 import pytest
 
-from sim.control import CartesianImpedanceController, TeachingController, respect_joint_limits
-from sim.panda import READY_Q, orientation_error
-from sim.world import World
+from sim.world.control import CartesianImpedanceController, TeachingController, respect_joint_limits
+from sim.world.panda import READY_Q, orientation_error
+from sim.world.scene import World
 
 START = [0.45, -0.05, 0.25]
 
@@ -137,7 +137,7 @@ def test_joint_limit_guard_pushes_back_and_brakes(world):
 
 
 def test_diagonal_damping_design_equals_the_general_one():
-    from sim.control import critical_damping, diagonal_critical_damping
+    from sim.world.control import critical_damping, diagonal_critical_damping
     rng = np.random.default_rng(2)
     for n in (3, 6, 6, 3, 6):
         A = rng.normal(size=(n, n))

@@ -5,7 +5,7 @@ import pytest
 from matplotlib.path import Path
 
 from learn.cycles import CYCLES, cycle_size, dome_height, make_cycle_demos, reference_cycle
-from learn.data import Demos
+from learn.demos import Demos
 from learn.metrics import interior_point
 
 

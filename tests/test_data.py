@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from learn.data import (MAX_SAMPLES, DemoError, Demos, lasa_shapes, load_demos, load_lasa, load_npz, save_npz,
-                        validate)
+from learn.data import lasa_shapes, load_demos, load_lasa, load_npz, save_npz
+
+from learn.demos import MAX_SAMPLES, DemoError, Demos, validate
 
 
 def _demos(**kw) -> Demos:

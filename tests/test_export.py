@@ -9,8 +9,8 @@ from collect.export import export_npz, read_recording_demos, recording_to_demos_
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
 from collect.reader import read_recording
 from collect.record import record
-from sim.messages import RobotState
-from sim.tasks import get_task
+from sim.bus.messages import RobotState
+from sim.world.tasks import get_task
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from learn.cycles import make_cycle_demos
-from learn.data import DemoError, Demos, load_lasa
+from learn.data import load_lasa
+from learn.demos import DemoError, Demos
 from learn.fit import fit
 from learn.train import preset
 

@@ -16,8 +16,8 @@ from contextlib import contextmanager
 import numpy as np
 
 from bench.foxglove_client import FoxgloveClient, twist
+from sim.bus.transport import free_port
 from sim.ticklog import read_tick_log
-from sim.transport import free_port
 
 ROBOT = "panda"
 TOPICS = {"/panda/scene", "/tf", "/panda/ee_pose", "/panda/state", "/panda/metrics", "/panda/wrench/external",
@@ -114,8 +114,8 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
 
 
 def _refused(payload: bytes) -> bool:
-    from sim.foxglove import MAX_CLIENT_MESSAGE
-    from sim.messages import MessageError, Twist
+    from sim.bus.messages import MessageError, Twist
+    from sim.faces.foxglove import MAX_CLIENT_MESSAGE
 
     try:
         Twist.decode(payload, "/cmd_vel", MAX_CLIENT_MESSAGE)
@@ -246,7 +246,7 @@ def test_episodes_twists_and_pushes_from_foxglove_are_recorded_with_their_source
 
     from collect.reader import read_recording
     from collect.teleop import teleop
-    from sim.transport import ZenohOptions
+    from sim.bus.transport import ZenohOptions
     from test_schemas_foxglove import validate_recording
 
     robot, port, out = "fxrec", free_port(), tmp_path / "foxglove.mcap"

@@ -13,10 +13,11 @@ import time
 import zenoh
 
 from collect.export import read_recording_demos
-from collect.live import record_from_zenoh, record_teleop
+from collect.live import record_from_zenoh
 from collect.reader import read_recording
-from sim.messages import EpisodeEvent, Keys, MessageError, RobotState, VelocityCommand
-from sim.transport import ZenohOptions, free_port, open_session
+from collect.teleop import record_teleop
+from sim.bus.messages import EpisodeEvent, Keys, MessageError, RobotState, VelocityCommand
+from sim.bus.transport import ZenohOptions, free_port, open_session
 from test_schemas_foxglove import validate_recording
 
 

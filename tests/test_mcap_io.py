@@ -1,4 +1,4 @@
-"""RecordingWriter: channels from sim.messages, run/episode metadata, flushes, finalisation on errors."""
+"""RecordingWriter: channels from sim.bus.messages, run/episode metadata, flushes, finalisation on errors."""
 
 import json
 import shutil
@@ -15,7 +15,7 @@ from collect.mcap_io import (
     standard_channels,
 )
 from collect.reader import read_recording, scan_file
-from sim.messages import RobotState, WrenchStamped, joint_states, schema_of
+from sim.bus.messages import RobotState, WrenchStamped, joint_states, schema_of
 
 NAMES = [f"panda_joint{i}" for i in range(1, 8)]
 

@@ -1,12 +1,12 @@
-"""sim.messages: decoding untrusted payloads raises nothing but MessageError, and refuses what it must."""
+"""sim.bus.messages: decoding untrusted payloads raises nothing but MessageError, and refuses what it must."""
 
 import json
 
 import pytest
 
 from bench.hostile import BIG_INT, HOSTILE_LEAVES, payloads
-from sim.messages import (MAX_CONTAINERS, EpisodeEvent, MessageError, RobotState, TwistInFrame, VelocityCommand,
-                          WrenchStamped, parse_json)
+from sim.bus.messages import (MAX_CONTAINERS, EpisodeEvent, MessageError, RobotState, TwistInFrame, VelocityCommand,
+                              WrenchStamped, parse_json)
 
 Z9 = [0.1] * 9
 TEMPLATES = {

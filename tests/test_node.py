@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim.messages import Keys, RobotState, VelocityCommand, WrenchStamped
+from sim.bus.messages import Keys, RobotState, VelocityCommand, WrenchStamped
+from sim.bus.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
 from sim.ticklog import read_tick_log
-from sim.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
 
 ROBOT = "ntest"
 KEYS = Keys(ROBOT)

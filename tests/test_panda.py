@@ -1,13 +1,13 @@
-"""sim.panda: kinematics and dynamics agree with the simulation; the PyBullet pitfalls are handled."""
+"""sim.world.panda: kinematics and dynamics agree with the simulation; the PyBullet pitfalls are handled."""
 
 import jsonschema
 import numpy as np
 import pybullet as pb
 import pytest
 
-from sim.messages import EE_FRAME, WORLD_FRAME, RobotState
-from sim.panda import DOWN_ORIENTATION, DQ_MAX, Q_MAX, Q_MIN, READY_Q, TAU_MAX, orientation_error
-from sim.world import World
+from sim.bus.messages import EE_FRAME, WORLD_FRAME, RobotState
+from sim.world.panda import DOWN_ORIENTATION, DQ_MAX, Q_MAX, Q_MIN, READY_Q, TAU_MAX, orientation_error
+from sim.world.scene import World
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from learn.cycles import cycle_size, make_cycle_demos, reference_cycle
-from learn.data import DemoError
+from learn.demos import DemoError
 from learn.periodic import CONTRACTION_FORMS, PeriodicConfig, PeriodicDS, PeriodicField, fit_periodic
 from learn.rollout import rk4_final
 from learn.train import preset

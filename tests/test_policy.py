@@ -20,11 +20,11 @@ import zenoh
 from learn import Demos, fit, load_model, save_model
 from learn.data import synthetic_reach
 from learn.train import PRESETS
-from sim.limits import VelocityLimits
 from serve.policy import PolicyNode, PolicySettings, query_info
 from serve.swap import SwapSettings
-from sim.messages import Keys, RobotState, VelocityCommand
-from sim.transport import ZenohOptions, free_port, is_loopback, json_encoding, listening_addresses, open_session
+from sim.bus.limits import VelocityLimits
+from sim.bus.messages import Keys, RobotState, VelocityCommand
+from sim.bus.transport import ZenohOptions, free_port, is_loopback, json_encoding, listening_addresses, open_session
 
 TARGET = np.array([0.5, 0.0, 0.3])
 ROBOT = "ptest"

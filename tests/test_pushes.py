@@ -1,12 +1,12 @@
-"""sim.pushes: human-like push profiles, seeded presets, schedule files with one-line errors, applied in sim."""
+"""sim.world.pushes: human-like push profiles, seeded presets, schedule files with one-line errors, applied in sim."""
 
 
 import numpy as np
 import pytest
 
-from sim.control import CartesianImpedanceController
-from sim.pushes import PRESETS, Push, PushFileError, PushSchedule, load, preset, schedule
-from sim.world import World
+from sim.world.control import CartesianImpedanceController
+from sim.world.pushes import PRESETS, Push, PushFileError, PushSchedule, load, preset, schedule
+from sim.world.scene import World
 
 
 def test_a_push_ramps_up_and_down_with_its_peak_and_duration():

@@ -9,7 +9,7 @@ from mcap.writer import Writer
 
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
 from collect.reader import read_recording, scan_file
-from sim.messages import EpisodeEvent, RobotState, WrenchStamped
+from sim.bus.messages import EpisodeEvent, RobotState, WrenchStamped
 
 NAMES = [f"panda_joint{i}" for i in range(1, 8)]
 RUN = dict(task="lasa:Angle", kind="discrete", frame_origin=[0.5, 0.0, 0.1],

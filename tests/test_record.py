@@ -13,8 +13,8 @@ import pytest
 from collect.mcap_io import RecordingError
 from collect.reader import read_recording, scan_file
 from collect.record import record
-from sim.pushes import load as load_pushes
-from sim.tasks import get_task
+from sim.world.pushes import load as load_pushes
+from sim.world.tasks import get_task
 from test_schemas_foxglove import validate_recording
 
 PUSH = {"t0": 0.6, "duration": 0.3, "force": [0.0, 30.0, 2.0], "label": "left"}

@@ -7,7 +7,7 @@ from collect.mcap_io import RecordingError
 from collect.reader import read_recording, scan_file
 from collect.record import record
 from collect.repair import CLOSE_NOTE, repair
-from sim.messages import EpisodeEvent
+from sim.bus.messages import EpisodeEvent
 from test_schemas_foxglove import validate_recording
 
 

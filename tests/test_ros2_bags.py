@@ -16,8 +16,9 @@ from collect.reader import scan_file
 from collect.record import record
 from collect.ros2bag import BagSelection
 from learn.cli import main as learn_main
-from learn.data import DemoError, load_demos, synthetic_reach
-from sim import ros2
+from learn.data import load_demos, synthetic_reach
+from learn.demos import DemoError
+from sim.bus import ros2
 
 T = ros2.TYPESTORE.types
 

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim import rmw_zenoh as rz
-from sim import ros2
-from sim.transport import ZenohOptions, free_port, open_session
+from sim.bus import rmw_zenoh as rz
+from sim.bus import ros2
+from sim.bus.transport import ZenohOptions, free_port, open_session
 
 ROBOT = "panda"
 TOPICS = {"/panda/joint_states": "sensor_msgs/msg/JointState", "/panda/ee_pose": "geometry_msgs/msg/PoseStamped",

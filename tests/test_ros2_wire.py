@@ -1,4 +1,4 @@
-"""sim.rmw_zenoh and sim.ros2: the wire layout pinned to rmw_zenoh's own sources and to bytes a real rmw_zenoh
+"""sim.bus.rmw_zenoh and sim.bus.ros2: the wire layout pinned to rmw_zenoh's own sources and to bytes a real rmw_zenoh
 sent, and CDR decoding that refuses hostile payloads with its own error only.
 
 Pinned constants: the type hashes of INTEROP.md and of rmw_zenoh's docs/design.md example (String), the rest
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from bench.hostile import generic
-from sim import rmw_zenoh as rz
-from sim import ros2
-from sim.messages import MessageError
+from sim.bus import rmw_zenoh as rz
+from sim.bus import ros2
+from sim.bus.messages import MessageError
 
 HASHES = {
     "geometry_msgs/msg/TwistStamped": "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64",

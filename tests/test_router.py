@@ -6,7 +6,7 @@ import subprocess
 import sys
 import threading
 
-from sim.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
+from sim.bus.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
 
 
 def test_serve_router_connects_peers_listens_on_loopback_and_stops_on_ctrl_c():

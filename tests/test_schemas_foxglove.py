@@ -1,7 +1,7 @@
 """Every message of a recording is valid under its channel's schema, and foxglove.* under Foxglove's own.
 
 ``validate_recording(path)`` is the check every file-writing test uses (``from test_schemas_foxglove
-import validate_recording``): each channel's registered schema must be the one of ``sim.messages``
+import validate_recording``): each channel's registered schema must be the one of ``sim.bus.messages``
 (one schema, one place), every message must validate against it, and every ``foxglove.*`` message
 must also validate against Foxglove's published schema in ``tests/foxglove_schemas/``.
 """
@@ -17,7 +17,7 @@ import pytest
 
 from collect.mcap_io import RecordingWriter, RunMetadata, standard_channels
 from collect.reader import scan_file
-from sim.messages import (
+from sim.bus.messages import (
     FOXGLOVE_SCHEMAS,
     LFD_MESSAGES,
     EpisodeEvent,
@@ -61,7 +61,7 @@ def validate_recording(path: str | Path) -> dict[str, int]:
         schema = scan.schemas[ch.schema_id]
         assert schema.encoding == "jsonschema", f"{ch.topic}: schema encoding {schema.encoding}"
         registered = json.loads(schema.data)
-        assert registered == schema_of(schema.name), f"{ch.topic}: schema {schema.name} differs from sim.messages"
+        assert registered == schema_of(schema.name), f"{ch.topic}: schema {schema.name} differs from sim.bus.messages"
         validators[cid] = [(schema.name, _validator(registered))]
         if schema.name.startswith("foxglove."):
             assert schema.name in published_schemas(), f"no published schema for {schema.name}"

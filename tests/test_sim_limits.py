@@ -1,9 +1,9 @@
-"""sim.limits: speed and acceleration bounds of the commanded velocity."""
+"""sim.bus.limits: speed and acceleration bounds of the commanded velocity."""
 
 import numpy as np
 import pytest
 
-from sim.limits import TICK, VelocityLimiter, VelocityLimits
+from sim.bus.limits import TICK, VelocityLimiter, VelocityLimits
 
 
 def test_speed_is_bounded_and_direction_kept():

@@ -1,10 +1,10 @@
-"""sim.tasks: every task declares a consistent frame, plane and target; its reference paths fit the workspace."""
+"""sim.world.tasks: every task declares a consistent frame, plane and target; its reference paths fit the workspace."""
 
 import numpy as np
 import pytest
 
-from sim.tasks import TASKS, get_task, kidney, lasa_names, massage_surface
-from sim.world import World
+from sim.world.scene import World
+from sim.world.tasks import TASKS, get_task, kidney, lasa_names, massage_surface
 
 NAMES = ["reach", "massage", "wipe", "lasa:Angle", "lasa:Sine", "lasa:Multi_Models_1"]
 

@@ -1,12 +1,12 @@
-"""sim.teacher: a human-like, seeded virtual hand that guides the arm in teaching mode."""
+"""sim.world.teacher: a human-like, seeded virtual hand that guides the arm in teaching mode."""
 
 import numpy as np
 import pytest
 
-from sim.control import TeachingController
-from sim.tasks import get_task
-from sim.teacher import Teacher
-from sim.world import World
+from sim.world.control import TeachingController
+from sim.world.scene import World
+from sim.world.tasks import get_task
+from sim.world.teacher import Teacher
 
 
 def _line(n=200):

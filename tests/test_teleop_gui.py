@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from collect.reader import read_recording
-from sim.transport import free_port
+from sim.bus.transport import free_port
 from test_schemas_foxglove import validate_recording
 from test_teleop_keyboard import Tmux, _need
 
@@ -41,10 +41,10 @@ def _free_display() -> int:
 
 
 def _project(points: np.ndarray) -> np.ndarray:
-    """World points (N, 3) -> window pixels (N, 2) under the GUI's camera (sim.world.GUI_CAMERA)."""
+    """World points (N, 3) -> window pixels (N, 2) under the GUI's camera (sim.world.scene.GUI_CAMERA)."""
     import pybullet as pb
 
-    from sim.world import GUI_CAMERA
+    from sim.world.scene import GUI_CAMERA
 
     dist, yaw, pitch, target = GUI_CAMERA
     V = np.asarray(pb.computeViewMatrixFromYawPitchRoll(target, dist, yaw, pitch, 0.0, 2)).reshape(4, 4).T

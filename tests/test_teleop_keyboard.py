@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from collect.reader import read_recording
-from sim.transport import free_port
+from sim.bus.transport import free_port
 from test_schemas_foxglove import validate_recording
 
 TARGET = np.array([0.5, 0.0, 0.25])       # the reach task's target (world)

@@ -8,7 +8,7 @@ from collect.export import recording_to_demos_arrays
 from collect.info import info
 from collect.mcap_io import RecordingWriter, RunMetadata
 from collect.reader import read_recording
-from sim.messages import RobotState
+from sim.bus.messages import RobotState
 from test_schemas_foxglove import validate_recording
 
 

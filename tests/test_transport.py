@@ -1,4 +1,4 @@
-"""sim.transport: zenoh sessions are loopback-only without multicast unless asked otherwise."""
+"""sim.bus.transport: zenoh sessions are loopback-only without multicast unless asked otherwise."""
 
 import json
 import threading
@@ -6,8 +6,8 @@ import time
 
 import pytest
 
-from sim.transport import (DEFAULT_ROUTER_PORT, TransportError, ZenohOptions, free_port, is_loopback,
-                           listening_addresses, open_session, zenoh_config)
+from sim.bus.transport import (DEFAULT_ROUTER_PORT, TransportError, ZenohOptions, free_port, is_loopback,
+                               listening_addresses, open_session, zenoh_config)
 
 
 def _conf(opts):

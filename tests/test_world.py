@@ -1,10 +1,10 @@
-"""sim.world: own PyBullet clients, Z-up gravity at 1 kHz, a table at z = 0, visual-only markers and surface."""
+"""sim.world.scene: own PyBullet clients, Z-up gravity at 1 kHz, a table at z = 0, visual-only markers and surface."""
 
 import numpy as np
 import pybullet as pb
 import pytest
 
-from sim.world import World
+from sim.world.scene import World
 
 
 def test_several_worlds_in_one_process_are_independent():

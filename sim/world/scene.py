@@ -21,7 +21,7 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from sim.panda import Panda
+from sim.world.panda import Panda
 
 GRAVITY = 9.81
 TABLE_HALF_EXTENTS = (0.7, 0.8, 0.025)    # m; top surface at z = 0

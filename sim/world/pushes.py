@@ -225,7 +225,7 @@ class LivePushes:
 
     At most ``MAX_LIVE_PUSHES`` act at once (further requests are refused: ``add`` returns False);
     finished ones are forgotten, so the list stays short however long the run. Force and duration
-    are bounded by the request's decoder (:class:`sim.messages.PushRequest`).
+    are bounded by the request's decoder (:class:`sim.bus.messages.PushRequest`).
     """
 
     def __init__(self, max_active: int = MAX_LIVE_PUSHES):

@@ -28,7 +28,7 @@ EE_FRAME = "panda_grasptarget"
 class MessageError(ValueError):
     """A payload that is not a valid message of the expected schema.
 
-    ``reason`` is the drop counter it goes to (:class:`~sim.boundary.DropLog`); subclasses name theirs."""
+    ``reason`` is the drop counter it goes to (:class:`~sim.bus.boundary.DropLog`); subclasses name theirs."""
 
     reason: ClassVar[str] = "malformed"
 
@@ -675,7 +675,7 @@ MAX_PUSH_DURATION = 2.0      # s
 @dataclass
 class PushRequest(Message):
     """``lfd.PushRequest`` on ``<robot>/cmd/push``: apply a push now (peak ``force`` N, world frame,
-    over ``duration`` s, the sin² profile of :mod:`sim.pushes`). Bounded when decoded: at most
+    over ``duration`` s, the sin² profile of :mod:`sim.world.pushes`). Bounded when decoded: at most
     ``MAX_PUSH_FORCE`` N and ``MAX_PUSH_DURATION`` s."""
 
     force: list[float]

@@ -8,7 +8,7 @@ not a backlog), so memory stays bounded whatever arrives.
 
 :class:`DropLog` counts every input a node refuses, by reason, and logs it without flooding: the
 first drop of each reason at once, then at most one line per ``interval`` seconds per reason, carrying
-the number suppressed since. Decoding itself is :mod:`sim.messages` (nothing but ``MessageError``).
+the number suppressed since. Decoding itself is :mod:`sim.bus.messages` (nothing but ``MessageError``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Any, Callable, Iterator
 
-from sim.messages import MAX_PAYLOAD_BYTES
+from sim.bus.messages import MAX_PAYLOAD_BYTES
 
 INBOX_CAPACITY = 1024        # samples waiting for a worker; at 1 kHz, one second of backlog
 INBOX_BUDGET = 8 * 1024 * 1024   # payload bytes waiting for a worker

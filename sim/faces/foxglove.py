@@ -35,9 +35,9 @@ Threads. The robot's tick thread only calls :meth:`LiveView.on_tick` (one tuple 
 The view thread wakes at ``rate`` Hz, takes the newest state, computes the link poses on its own
 *kinematic twin* (a second PyBullet DIRECT client: the tick thread's client is never touched from
 here) and logs the channels (skipped while no client subscribes). The input thread takes client
-messages from a bounded :class:`~sim.boundary.Inbox` (the SDK's callback checks the size before
-anything else), decodes them through :mod:`sim.messages`, and publishes. Every refused message is
-counted by reason (:class:`~sim.boundary.DropLog`), logged (throttled) and shown on the stats channel.
+messages from a bounded :class:`~sim.bus.boundary.Inbox` (the SDK's callback checks the size before
+anything else), decodes them through :mod:`sim.bus.messages`, and publishes. Every refused message is
+counted by reason (:class:`~sim.bus.boundary.DropLog`), logged (throttled) and shown on the stats channel.
 ``follow`` mode feeds the view from zenoh (``<robot>/state``, ``<robot>/wrench/external``) instead,
 for a process without the robot in it (``serve start``, ``collect teleop --attach``).
 """
@@ -58,9 +58,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.boundary import DropLog, Inbox
-from sim.limits import VelocityLimiter, VelocityLimits
-from sim.messages import (
+from sim.bus.boundary import DropLog, Inbox
+from sim.bus.limits import VelocityLimiter, VelocityLimits
+from sim.bus.messages import (
     LOG_TOPIC,
     MAX_PAYLOAD_BYTES,
     TF_TOPIC,
@@ -81,7 +81,7 @@ from sim.messages import (
     vec3,
 )
 
-log = logging.getLogger("sim.foxglove")
+log = logging.getLogger("sim.faces.foxglove")
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -155,7 +155,7 @@ def task_overlay(task: str | None) -> Overlay:
     """The target and first reference path of ``task`` (None: nothing to draw)."""
     if task is None:
         return Overlay()
-    from sim.tasks import get_task
+    from sim.world.tasks import get_task
 
     spec = get_task(task)
     path = spec.demo_paths(1, np.random.default_rng(0))[0][1]
@@ -165,7 +165,7 @@ def task_overlay(task: str | None) -> Overlay:
 
 def policy_info_query(session: Any, keys: Keys, timeout: float = 0.5) -> Callable[[], dict | None]:
     """A poll of the policy's info queryable (``<robot>/policy/info``); None while none answers."""
-    from sim.transport import query_json
+    from sim.bus.transport import query_json
 
     def poll() -> dict | None:
         try:
@@ -207,7 +207,7 @@ class _LogTap(logging.Handler):
         self.records: deque = deque(maxlen=capacity)
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.name.startswith("sim.foxglove") and record.levelno < logging.WARNING:
+        if record.name.startswith("sim.faces.foxglove") and record.levelno < logging.WARNING:
             return
         self.records.append((record.created, record.levelno, record.getMessage()[:1000], record.name,
                              record.pathname, record.lineno))
@@ -452,7 +452,7 @@ class LiveView:
                                          color=Color(r=1.0, g=0.3, b=0.1, a=1.0)))
         entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="push", arrows=arrows))
         if static:
-            from sim.world import TABLE_CENTER, TABLE_HALF_EXTENTS
+            from sim.world.scene import TABLE_CENTER, TABLE_HALF_EXTENTS
 
             ov = self.overlay
             entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="table", cubes=[CubePrimitive(
@@ -596,7 +596,7 @@ class LiveView:
         ``--gui`` robot's window is connected first (PyBullet's GUI client answers
         ``getDebugVisualizerCamera`` with zeros when a DIRECT client was connected before it)."""
         if self._twin is None:
-            from sim.panda import KinematicTwin
+            from sim.world.panda import KinematicTwin
 
             self._twin = KinematicTwin()
         return self._twin
@@ -619,8 +619,8 @@ def _is_loopback(host: str) -> bool:
 
 def robot_face(endpoint: tuple[str, int], overlay: Overlay | None = None,
                limits: VelocityLimits = VelocityLimits(), **kw: Any) -> Callable:
-    """A :data:`sim.node.FaceFactory`: the live view of an in-process robot node."""
-    def make(session, node) -> LiveView:
+    """A :data:`sim.faces.FaceFactory`: the live view of an in-process robot node."""
+    def make(session, node, stop) -> LiveView:
         ov = overlay or Overlay()
         if ov.info is None:
             ov.info = policy_info_query(session, node.keys)

@@ -15,7 +15,7 @@ Stamps are simulation time. It subscribes to
     /cmd_vel                   geometry_msgs/msg/Twist         the same, from teleop_twist_keyboard & co.
 
 An adapter at the edge, not a second robot: the tick thread only hands over the newest state and
-push force (:meth:`RobotRosFace.on_tick`, one assignment: a :class:`sim.node.Face`); CDR encoding and publishing happen in this
+push force (:meth:`RobotRosFace.on_tick`, one assignment: a :class:`sim.faces.Face`); CDR encoding and publishing happen in this
 face's own thread. Commands take the robot's own command path: each valid ROS command becomes a
 ``lfd.VelocityCommand`` (source ``ros2:<topic>``) put on ``<robot>/cmd/ee_velocity`` *inside this
 session* (``Locality.SESSION_LOCAL``: it never leaves the process), so the node's inbox, speed and
@@ -24,9 +24,9 @@ TwistStamped whose stamp is that of a state we published answers that state (loc
 latency, as on the JSON path). A ``/cmd_vel`` Twist carries no stamp and teleop tools send one per
 key press: the face repeats the newest one every ``REISSUE_S`` for ``cmd_vel_hold`` seconds.
 
-Every sample is untrusted: queued by a size-capped :class:`~sim.boundary.Inbox`, checked for
-rmw_zenoh's attachment, decoded by :func:`sim.ros2.decode`, range-checked; every refusal is counted
-in the node's :class:`~sim.boundary.DropLog` (reasons ``attachment``, ``malformed``, ``foreign``).
+Every sample is untrusted: queued by a size-capped :class:`~sim.bus.boundary.Inbox`, checked for
+rmw_zenoh's attachment, decoded by :func:`sim.bus.ros2.decode`, range-checked; every refusal is counted
+in the node's :class:`~sim.bus.boundary.DropLog` (reasons ``attachment``, ``malformed``, ``foreign``).
 """
 
 from __future__ import annotations
@@ -37,19 +37,19 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
 
-from sim import ros2
-from sim.boundary import DropLog, Inbox
-from sim.messages import EE_FRAME, WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
-from sim.rmw_zenoh import Qos, RosNode, check_node_name, take
+from sim.bus import ros2
+from sim.bus.boundary import DropLog, Inbox
+from sim.bus.messages import EE_FRAME, WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
+from sim.bus.rmw_zenoh import Qos, RosNode, check_node_name, take
+from sim.bus.transport import json_encoding
 from sim.supervisor import supervise
-from sim.transport import json_encoding
 
-log = logging.getLogger("sim.ros2")
+log = logging.getLogger("sim.faces.ros2")
 REISSUE_S = 0.02            # s between repetitions of a held /cmd_vel command (below the node's deadline)
 YIELD_S = 50e-6             # real time: a pause between two messages, so the 1 kHz loop's callbacks get the GIL
 REPUBLISH_S = 0.05          # lockstep: s after which an unanswered state is sent again (it or its answer was lost)
@@ -77,6 +77,8 @@ class Ros2Settings:
 
 class RobotRosFace:
     """The ROS 2 node of one robot on an open session; ``start``, then :meth:`publish` from the tick thread."""
+
+    name = "ros2"          # its statistics in the node's summary
 
     def __init__(self, session: zenoh.Session, keys: Keys, settings: Ros2Settings, drops: DropLog,
                  max_payload: int, every_tick: bool):
@@ -161,7 +163,7 @@ class RobotRosFace:
 
     # ------------------------------------------------------------------ publishing
     def _publish_loop(self) -> None:
-        from sim.node import Pacer
+        from sim.pacer import Pacer
 
         pacer = None if self.every_tick else Pacer(1.0 / self.settings.rate)
         last, sent = None, 0.0
@@ -298,3 +300,15 @@ class _StateMessages:
         ros2.set_xyz(self.twist.twist.linear, state.ee_linear_velocity)
         ros2.set_xyz(self.twist.twist.angular, state.ee_angular_velocity)
         ros2.set_xyz(self.wrench.wrench.force, force)
+
+
+def robot_ros_face(settings: Ros2Settings) -> Callable:
+    """A :data:`sim.faces.FaceFactory`: the ROS 2 node of an in-process robot node (``sim run --ros2``);
+    its death stops the robot. Publishes every tick when the node runs lockstep or at ``rate`` ≥ the
+    tick rate, else at ``rate``."""
+    def make(session: zenoh.Session, node: Any, stop: threading.Event) -> RobotRosFace:
+        s = node.settings
+        every_tick = s.lockstep or settings.rate * s.dt >= 1.0 - 1e-9
+        face = RobotRosFace(session, node.keys, settings, node.drops, s.max_payload, every_tick=every_tick)
+        return face.start(on_fatal=lambda _: stop.set())
+    return make

@@ -38,7 +38,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.panda import DOWN_ORIENTATION
+from sim.world.panda import DOWN_ORIENTATION
 
 DemoPath = tuple[np.ndarray, np.ndarray]      # (ts (M,), positions (M, 3))
 

@@ -24,7 +24,7 @@ them), and gives every publisher and subscriber a node token of its own from a n
 from the entity counter (rmw_zenoh: one node token, one counter). None of these stops the two talking.
 
 The attachment is written and read with ``zenoh.ext`` (zenoh's own serializer), the GID hashed by
-``xxhash``, CDR and type hashes come from :mod:`sim.ros2` (rosbags). :class:`RosNode` is one ROS 2 node on
+``xxhash``, CDR and type hashes come from :mod:`sim.bus.ros2` (rosbags). :class:`RosNode` is one ROS 2 node on
 an open zenoh session; its publishers and subscribers are plain zenoh ones on the keys above.
 """
 
@@ -40,8 +40,8 @@ import xxhash
 import zenoh
 import zenoh.ext as zext
 
-from sim import ros2
-from sim.messages import MessageError
+from sim.bus import ros2
+from sim.bus.messages import MessageError
 
 ADMIN_SPACE = "@ros2_lv"
 NODE, PUBLISHER, SUBSCRIPTION = "NN", "MP", "MS"
@@ -275,6 +275,6 @@ class RosNode:
 
 def take(sample: zenoh.Sample, typename: str, where: str, max_bytes: int) -> tuple[Any, Attachment]:
     """An untrusted sample on a ROS 2 data key -> (message, attachment); raises only ``MessageError``
-    (:class:`AttachmentError` or :class:`~sim.ros2.Ros2MessageError`)."""
+    (:class:`AttachmentError` or :class:`~sim.bus.ros2.Ros2MessageError`)."""
     att = decode_attachment(attachment_of(sample), where)
     return ros2.decode(sample.payload.to_bytes(), typename, where, max_bytes), att

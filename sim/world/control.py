@@ -44,8 +44,8 @@ import math
 
 import numpy as np
 
-from sim.limits import bounded3
-from sim.panda import N_ARM, Panda, PandaReading, orientation_error, quat_multiply
+from sim.bus.limits import bounded3
+from sim.world.panda import N_ARM, Panda, PandaReading, orientation_error, quat_multiply
 
 LIMIT_MARGIN = 0.12        # rad: repulsion starts this far from a position limit
 VELOCITY_SOFT = 0.85       # fraction of the velocity limit above which joints are braked

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import zenoh
 
-from sim.messages import MessageError, parse_json
+from sim.bus.messages import MessageError, parse_json
 
-log = logging.getLogger("sim.transport")
+log = logging.getLogger("sim.bus.transport")
 LOOPBACK = "127.0.0.1"
 DEFAULT_ROUTER_PORT = 7447
 MODES = ("peer", "client", "router")

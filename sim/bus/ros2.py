@@ -6,7 +6,7 @@ byte by hand. The builders turn our values (seconds, metres, PyBullet quaternion
 message objects; the readers turn decoded messages back into checked values.
 
 Every CDR payload from outside is untrusted: :func:`decode` caps its size before decoding and raises
-nothing but :class:`Ros2MessageError` (a :class:`~sim.messages.MessageError` naming the key and the
+nothing but :class:`Ros2MessageError` (a :class:`~sim.bus.messages.MessageError` naming the key and the
 problem), whatever rosbags' generated deserialiser trips on; the readers accept only finite numbers of
 sane magnitude (:data:`MAX_ABS`) and stamps a ``builtin_interfaces/Time`` can hold.
 """
@@ -19,7 +19,7 @@ from typing import Any, Sequence
 
 from rosbags.typesys import Stores, get_typestore
 
-from sim.messages import MAX_PAYLOAD_BYTES, MessageError
+from sim.bus.messages import MAX_PAYLOAD_BYTES, MessageError
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)     # immutable after construction: type classes and codecs
 _T = TYPESTORE.types

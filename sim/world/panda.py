@@ -39,7 +39,7 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from sim.messages import WORLD_FRAME, RobotState
+from sim.bus.messages import WORLD_FRAME, RobotState
 
 URDF = "franka_panda/panda.urdf"
 EE_LINK = 11                          # panda_grasptarget
