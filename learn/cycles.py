@@ -22,7 +22,8 @@ import numpy as np
 
 from learn.demos import Demos, validate
 
-CYCLES = ("ellipse", "bean", "square", "horseshoe")
+CYCLES = ("ellipse", "bean", "square", "horseshoe", "thick_c", "kidney", "s_band")
+NOT_STAR_SHAPED = ("horseshoe", "thick_c", "kidney", "s_band")
 
 _CENTRE = np.array([0.45, 0.05])      # where the shapes sit (m), like a spot on a table
 _PERIOD = 4.0                         # nominal time for one revolution (s)
@@ -67,24 +68,34 @@ def _square(u: np.ndarray) -> np.ndarray:
     return out
 
 
-def _horseshoe(u: np.ndarray) -> np.ndarray:
-    # outline of a band of half-width w about the arc of radius Rc over ±135°, round caps; then a
-    # periodic Gaussian smoothing so the curvature is continuous (a hand would round the joins too)
-    Rc, w, half = 0.07, 0.025, np.deg2rad(135.0)
-    n = 4000
-    arc_o = np.linspace(-half, half, n)
-    pts = [np.stack([(Rc + w) * np.cos(arc_o), (Rc + w) * np.sin(arc_o)], 1)]
+def _band(centreline: np.ndarray, w: float) -> np.ndarray:
+    """The outline of a band of half-width ``w`` about an open, smooth ``centreline`` (n, 2), with
+    round caps, counter-clockwise: the left offset forward, a cap, the right offset backward, a cap.
+    (Each offset is a curve as long as the centreline's radius of curvature exceeds ``w``.)"""
+    d = np.gradient(centreline, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    normal = d @ np.array([[0.0, 1.0], [-1.0, 0.0]])         # +90°: the left of the direction of travel
+    n = len(centreline)
     cap = np.linspace(0, np.pi, n // 4)
-    e1 = Rc * np.array([np.cos(half), np.sin(half)])
-    pts.append(e1 + w * np.stack([np.cos(half + cap), np.sin(half + cap)], 1))
-    pts.append(np.stack([(Rc - w) * np.cos(arc_o[::-1]), (Rc - w) * np.sin(arc_o[::-1])], 1))
-    e2 = Rc * np.array([np.cos(-half), np.sin(-half)])
-    pts.append(e2 + w * np.stack([np.cos(-half + np.pi + cap), np.sin(-half + np.pi + cap)], 1))
-    curve = _resample(np.concatenate(pts), 4096)
+
+    def end_cap(p: np.ndarray, out: np.ndarray) -> np.ndarray:   # half circle from p + w·out turning left
+        a0 = np.arctan2(out[1], out[0])
+        return p + w * np.stack([np.cos(a0 + cap), np.sin(a0 + cap)], 1)
+
+    return np.concatenate([centreline - w * normal, end_cap(centreline[-1], -normal[-1]),
+                           (centreline + w * normal)[::-1], end_cap(centreline[0], normal[0])])
+
+
+def _smoothed(outline: np.ndarray, u: np.ndarray, turn: np.ndarray | None = None) -> np.ndarray:
+    """The closed ``outline`` resampled, smoothed by a periodic Gaussian (so the curvature is continuous:
+    a hand would round the joins too), optionally turned by ``turn``, its bounding box centred on 0,
+    and read at the parameters ``u`` (by arclength)."""
+    curve = _resample(outline, 4096)
     k = np.exp(-0.5 * (np.arange(-60, 61) / 20.0) ** 2)
     k /= k.sum()
     curve = np.stack([np.convolve(np.r_[c[-60:], c, c[:60]], k, mode="valid") for c in curve.T], 1)
-    curve = curve @ np.array([[0.0, 1.0], [-1.0, 0.0]])      # opening pointing down
+    if turn is not None:
+        curve = curve @ turn
     curve -= 0.5 * (curve.max(0) + curve.min(0))
     q = np.vstack([curve, curve[:1]])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
@@ -92,7 +103,43 @@ def _horseshoe(u: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(frac, s, q[:, j]) for j in range(2)], 1)
 
 
-_SHAPES = {"ellipse": _ellipse, "bean": _bean, "square": _square, "horseshoe": _horseshoe}
+def _arc(radius: float, half: float, n: int = 4000) -> np.ndarray:
+    a = np.linspace(-half, half, n)
+    return radius * np.stack([np.cos(a), np.sin(a)], 1)
+
+
+_DOWN = np.array([[0.0, 1.0], [-1.0, 0.0]])                 # turns an opening on the left to point down
+
+
+def _horseshoe(u: np.ndarray) -> np.ndarray:
+    # outline of a band of half-width 25 mm about the arc of radius 70 mm over ±135°
+    return _smoothed(_band(_arc(0.07, np.deg2rad(135.0)), 0.025), u, _DOWN)
+
+
+def _thick_c(u: np.ndarray) -> np.ndarray:
+    # a fat C: half-width 35 mm about an arc of radius 68 mm over ±135° (its hole 66 mm across)
+    return _smoothed(_band(_arc(0.068, np.deg2rad(135.0)), 0.035), u, _DOWN)
+
+
+def _kidney(u: np.ndarray) -> np.ndarray:
+    # a kidney whose dent is too deep for any point to see all of it: half-width 40 mm about an arc
+    # of radius 70 mm over ±100°
+    return _smoothed(_band(_arc(0.07, np.deg2rad(100.0)), 0.04), u, _DOWN)
+
+
+def _s_band(u: np.ndarray) -> np.ndarray:
+    # the outline of an S: a band of half-width 20 mm along two arcs of radius 45 mm, 240° each, bending
+    # opposite ways — no point sees the whole loop (a C has one bay to hide behind, an S has two)
+    R = 0.045
+    up = np.linspace(np.pi / 6, 1.5 * np.pi, 2000)                  # the top bowl, counter-clockwise ...
+    down = np.linspace(0.5 * np.pi, -5 * np.pi / 6, 2000)[1:]       # ... into the bottom one, clockwise
+    line = np.concatenate([np.stack([R * np.cos(up), R + R * np.sin(up)], 1),
+                           np.stack([R * np.cos(down), -R + R * np.sin(down)], 1)])
+    return _smoothed(_band(line, 0.02), u)
+
+
+_SHAPES = {"ellipse": _ellipse, "bean": _bean, "square": _square, "horseshoe": _horseshoe,
+           "thick_c": _thick_c, "kidney": _kidney, "s_band": _s_band}
 
 
 def _check(name: str) -> None:

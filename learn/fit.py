@@ -197,7 +197,7 @@ def evaluate_fit(motion: LearnedMotion, demos: Demos, repro: list[np.ndarray] | 
     cycle, period = learned_cycle(motion)
     reference = np.asarray(demos.meta["reference_cycle"]) if "reference_cycle" in demos.meta else None
     ref = reference if reference is not None else demo_cycle(demos.x)
-    centre = motion.target_task[:2] + motion.scale * np.asarray(motion.field.settings.centre)   # inside the cycle
+    centre = motion.target_task[:2] + motion.scale * np.asarray(motion.field.centre)   # inside the cycle
     ref_period = float(demos.meta.get("period") or demo_period(demos.x, demos.t, centre))
     m = periodic_metrics(f, cycle, period, ref, ref_period, reference_closed=reference is not None)
     return m.to_dict()
