@@ -18,6 +18,8 @@ noise and 100 Hz time stamps with jitter. ``lifted=True`` puts the planar loop o
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from learn.demos import Demos, validate
@@ -86,14 +88,15 @@ def _band(centreline: np.ndarray, w: float) -> np.ndarray:
                            (centreline + w * normal)[::-1], end_cap(centreline[0], normal[0])])
 
 
-def _smoothed(outline: np.ndarray, u: np.ndarray, turn: np.ndarray | None = None) -> np.ndarray:
-    """The closed ``outline`` resampled, smoothed by a periodic Gaussian (so the curvature is continuous:
-    a hand would round the joins too), optionally turned by ``turn``, its bounding box centred on 0,
-    and read at the parameters ``u`` (by arclength)."""
+def _smoothed(outline: np.ndarray, u: np.ndarray, turn: np.ndarray | None = None, blur: int = 20) -> np.ndarray:
+    """The closed ``outline`` resampled, smoothed by a periodic Gaussian of ``blur`` 4096ths of its
+    length (so the curvature is continuous: a hand would round the joins too), optionally turned by
+    ``turn``, its bounding box centred on 0, and read at the parameters ``u`` (by arclength)."""
     curve = _resample(outline, 4096)
-    k = np.exp(-0.5 * (np.arange(-60, 61) / 20.0) ** 2)
+    h = 3 * blur
+    k = np.exp(-0.5 * (np.arange(-h, h + 1) / blur) ** 2)
     k /= k.sum()
-    curve = np.stack([np.convolve(np.r_[c[-60:], c, c[:60]], k, mode="valid") for c in curve.T], 1)
+    curve = np.stack([np.convolve(np.r_[c[-h:], c, c[:h]], k, mode="valid") for c in curve.T], 1)
     if turn is not None:
         curve = curve @ turn
     curve -= 0.5 * (curve.max(0) + curve.min(0))
@@ -127,6 +130,36 @@ def _kidney(u: np.ndarray) -> np.ndarray:
     return _smoothed(_band(_arc(0.07, np.deg2rad(100.0)), 0.04), u, _DOWN)
 
 
+def _crescent(u: np.ndarray) -> np.ndarray:
+    # a moon: the disc of radius 100 mm less a disc of radius 78 mm whose centre is 50 mm to the right
+    # — 72 mm thick on the left, tapering to two tips a hand rounds (radius ~1 cm): no star centre
+    # (each tip hides behind the other)
+    R1, R2, off = 0.10, 0.078, 0.05
+    a = math.acos((R1 * R1 + off * off - R2 * R2) / (2 * R1 * off))      # the tips, seen from the big centre
+    b = math.pi - math.acos((R2 * R2 + off * off - R1 * R1) / (2 * R2 * off))   # ... from the small one
+    outer = np.linspace(a, 2 * np.pi - a, 4000)
+    inner = np.linspace(2 * np.pi - b, b, 4000)[1:-1]          # back along the bite, clockwise
+    outline = np.concatenate([R1 * np.stack([np.cos(outer), np.sin(outer)], 1),
+                              np.array([off, 0.0]) + R2 * np.stack([np.cos(inner), np.sin(inner)], 1)])
+    return _smoothed(outline, u, _DOWN.T, blur=100)
+
+
+def _dumbbell(u: np.ndarray) -> np.ndarray:
+    # two round lobes (radius 50 mm, 150 mm apart) joined by a waist 40 mm wide and 58 mm long: from
+    # any point, one lobe's shoulder hides behind the waist's corner — no star centre exists
+    R, c, w = 0.05, 0.075, 0.02
+    j = math.asin(w / R)                                      # where a lobe meets the waist, seen from its centre
+    right = np.linspace(-(np.pi - j), np.pi - j, 3000)
+    left = np.linspace(j, 2 * np.pi - j, 3000)
+    xj = c - R * math.cos(j)
+    waist = np.linspace(xj, -xj, 600)[1:-1]
+    outline = np.concatenate([np.stack([c + R * np.cos(right), R * np.sin(right)], 1),
+                              np.stack([waist, np.full(len(waist), w)], 1),
+                              np.stack([-c + R * np.cos(left), R * np.sin(left)], 1),
+                              np.stack([waist[::-1], np.full(len(waist), -w)], 1)])
+    return _smoothed(outline, u)
+
+
 def _s_band(u: np.ndarray) -> np.ndarray:
     # the outline of an S: a band of half-width 20 mm along two arcs of radius 45 mm, 240° each, bending
     # opposite ways — no point sees the whole loop (a C has one bay to hide behind, an S has two)
@@ -139,7 +172,8 @@ def _s_band(u: np.ndarray) -> np.ndarray:
 
 
 _SHAPES = {"ellipse": _ellipse, "bean": _bean, "square": _square, "horseshoe": _horseshoe,
-           "thick_c": _thick_c, "kidney": _kidney, "s_band": _s_band}
+           "thick_c": _thick_c, "kidney": _kidney, "s_band": _s_band,
+           "dumbbell": _dumbbell, "crescent": _crescent}
 
 
 def _check(name: str) -> None:

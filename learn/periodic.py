@@ -12,14 +12,16 @@ Lyapunov function (eq. 16) with g = g★∘(Φ − p)::
 
 ∇g★·x = 2g★ > 0 and J is invertible, so ∇g = Jᵀ∇g★ vanishes only at c0 = Φ⁻¹(p) (no spurious
 critical point of V), and g is proper with every level set a single closed curve (a rescaled copy
-of the cycle, mapped by Φ⁻¹). With q = ∇g, m = √(|q|² + ε²) and f the proposal network::
+of the cycle, mapped by Φ⁻¹). With q = ∇g, m = √(|q|² + ε²) and the proposal f = σ u(θ) τ̂ — a
+tangential speed profile over the cycle's phase θ, u(θ) = s0 + Σ_k s_k cos kθ + t_k sin kθ — ::
 
-    f(y) = Wᵀ φ(y) + w0,   φ_j(y) = exp(−|y − c_j|² / 2σ²)    RBF units on the demos, W by ridge regression
     τ  = J⊥ q / m                                  unit tangent of the level set (J⊥ = +90° rotation)
-    f3 = σ (v_min + softplus(σ τ·f)) τ             = R3 f with a guaranteed speed ≥ v_min along σ
+    f3 = σ (v_min + softplus(u(θ))) τ              = R3 f with a guaranteed speed ≥ v_min along σ
     f4 = −φ(g − δ) b q/m                           eq. 20 with β = b|∇g|² (α = 0), no division by s;
-         φ(e) = e/√(1 + e²) and q/m keep |ż| ≤ v_min + softplus(|f|) + b everywhere
+         φ(e) = e/√(1 + e²) and q/m keep |ż| ≤ v_min + softplus(max|u|) + b everywhere
     V̇  = (g − δ) q·(f3 + f4) = −(g − δ) φ(g − δ) b |q|²/m ≤ 0   (= 0 only on the cycle and at c0)
+
+(f3 → 0 at c0 where θ is undefined, because |τ| ≤ |q|/ε → 0 there: the field is continuous.)
 
 σ = ±1 is the demonstrated direction of travel. On the cycle the flow is f3 ≠ 0: no equilibrium,
 direction kept. **Guarantee** (whatever the weights, checked by ``learn check``): V̇ ≤ 0 everywhere;
@@ -37,14 +39,16 @@ V̇ keeps its sign for any w ∈ [0, 1]; "smooth" keeps w < 1, hence V̇ < 0 off
 "off" (measured in learn v1: the guarantee above already gives a unique attracting cycle; the switch
 stalled 1-3 % of random starts and cost 2-4× per query).
 
-Extra dims k ≥ 2 are functions of the plane, h_k(y) = U_kᵀ φ(y) + c_k::
+Extra dims k ≥ 2 are functions of the plane, h_k(y) = U_kᵀ φ(y) + c_k with RBF units
+φ_j(y) = exp(−|y − c_j|² / 2σ²) on the demos::
 
     ż_k = ∇h_k·ż01 − γ (z_k − h_k),   V_total = ½(g − δ)² + ½ Σ_k (z_k − h_k)²,   V̇_total ≤ 0.
 
 Fitting (``fit_periodic``) is closed form and deterministic: the loop's centre and direction, Φ by
 :func:`learn.unbend.unbend` when the loop is not star-shaped, F by ridge least squares of the on-cycle
-samples' log-radius in Φ's coordinates, W (the tangential speed) and U (the surfaces) by ridge
-regression on the RBF units, b from the demos' approach.
+samples' log-radius in Φ's coordinates, the speed profile u by Gauss-Newton on the demonstrated
+speeds (in slowness, so that the period comes out right), U (the surfaces) by ridge regression on the
+RBF units, b from the demos' approach.
 """
 
 from __future__ import annotations
@@ -67,9 +71,10 @@ _ROT = np.array([[0.0, -1.0], [1.0, 0.0]])          # J⊥: rotation by +90°
 class PeriodicConfig:
     dim: int = 2                      # state dimension (2 = planar; extra dims are functions of the plane)
     harmonics: int = 24               # K, Fourier terms of the cycle's log-radius F(θ)
-    units: int = 160                  # RBF units of f and of the surfaces h_k
+    speed_harmonics: int = 64         # S, Fourier terms of the speed profile u(θ)
+    units: int = 160                  # RBF units of the surfaces h_k (extra dims)
     sigma: float = 0.15               # their width (normalised units)
-    ridge: float = 1e-4               # ridge λ·N of their output layers
+    ridge: float = 1e-4               # ridge λ·N of the surfaces' and the speed profile's fits
     star_centre: tuple[float, float] = (0.0, 0.0)   # p: the star centre of g★, in Φ's coordinates
     direction: int = 1                # σ: +1 counter-clockwise, −1 clockwise (from the demos)
     delta: float = 1.0                # δ, the cycle's level of g
@@ -100,7 +105,8 @@ class PeriodicConfig:
             raise ValueError("periodic model: maps must be >= 0, and the contraction correction needs "
                              "the star-shaped g (maps 0)")
         if not (self.sigma > 0 and self.delta > 0 and self.b > 0 and self.v_min > 0 and self.eps > 0
-                and self.gamma >= 0 and self.units >= 1 and self.harmonics >= 0 and self.map_floor > 0):
+                and self.gamma >= 0 and self.units >= 1 and self.harmonics >= 0 and self.speed_harmonics >= 0
+                and self.map_floor > 0):
             raise ValueError("periodic model: config constants out of range")
 
     @classmethod
@@ -128,8 +134,8 @@ def _sigmoid1(x: float) -> float:
     return 1.0 / (1.0 + math.exp(-x)) if x > -700 else 0.0
 
 
-_ARRAYS = ("coef", "C", "W", "w0")
-_SURFACE_ARRAYS = ("U", "c")
+_ARRAYS = ("coef", "speed")
+_SURFACE_ARRAYS = ("C", "U", "c")
 
 
 class PeriodicField:
@@ -142,8 +148,8 @@ class PeriodicField:
         if missing:
             raise ValueError(f"periodic model: missing arrays {missing}")
         A = {k: np.asarray(arrays[k], dtype=np.float64) for k in need}
-        K, D, m = c.harmonics, c.units, c.dim - 2
-        shapes = {"coef": (2 * K + 1,), "C": (D, 2), "W": (D, 2), "w0": (2,), "U": (D, m), "c": (m,)}
+        K, S, D, m = c.harmonics, c.speed_harmonics, c.units, c.dim - 2
+        shapes = {"coef": (2 * K + 1,), "speed": (2 * S + 1,), "C": (D, 2), "U": (D, m), "c": (m,)}
         for k in need:
             if A[k].shape != shapes[k]:
                 raise ValueError(f"periodic model: array {k!r} has shape {A[k].shape}, expected {shapes[k]}")
@@ -154,17 +160,19 @@ class PeriodicField:
         self.phi = Unbending.from_arrays(arrays, c.maps, c.map_harmonics, c.map_floor)
         self.arrays = {**A, **self.phi.arrays()}
         self._k = np.arange(1, K + 1, dtype=np.float64)
+        self._ks = np.arange(1, S + 1, dtype=np.float64)
         self._p = np.asarray(c.star_centre, dtype=np.float64)
-        self._C, self._W, self._w0 = A["C"], A["W"], A["w0"]
-        self._isig = 1.0 / (2.0 * c.sigma ** 2)
-        self._cc = (self._C * self._C).sum(1) * self._isig
-        self._C2 = (2.0 * self._isig) * self._C.T.copy()          # y @ _C2 = 2 y·c_j / 2σ²
-        coef = A["coef"]
-        # F(θ) + i·0 = Re Σ_k (a_k − i b_k) e^{ikθ}: one complex dot product for one point
+        coef, sp = A["coef"], A["speed"]
+        # F(θ) = a0 + Re Σ_k (a_k − i b_k) e^{ikθ}: one complex dot product for one point; u(θ) the same
         self._Fw = coef[1:K + 1] - 1j * coef[K + 1:]
         self._Fwd = self._Fw * 1j * self._k
-        self._U = A.get("U")
-        self._c = A.get("c")
+        self._uw = sp[1:S + 1] - 1j * sp[S + 1:]
+        self._powers = max(K, S)
+        if c.dim > 2:
+            self._C, self._U, self._c = A["C"], A["U"], A["c"]
+            self._isig = 1.0 / (2.0 * c.sigma ** 2)
+            self._cc = (self._C * self._C).sum(1) * self._isig
+            self._C2 = (2.0 * self._isig) * self._C.T.copy()      # y @ _C2 = 2 y·c_j / 2σ²
         self.centre = self.phi.invert(self._p[None])[0]          # c0 = Φ⁻¹(p): the unstable equilibrium
 
     dim = property(lambda self: self._cfg.dim)
@@ -206,20 +214,20 @@ class PeriodicField:
         return g, q, H
 
     def _units(self, y: np.ndarray) -> np.ndarray:
-        """φ(y) (N, D)."""
+        """φ(y) (N, D), the surfaces' RBF units."""
         e = y @ self._C2
         e -= self._cc
         e -= (y * y).sum(1)[:, None] * self._isig               # = −|y − c_j|²/2σ²
         np.minimum(e, 0.0, out=e)
         return np.exp(e, out=e)
 
-    def _f(self, y: np.ndarray, phi: np.ndarray, jacobian: bool):
-        f = phi @ self._W + self._w0
-        if not jacobian:
-            return f, None
-        # ∂f_i/∂y_k = Σ_j W_ji φ_j (c_jk − y_k)/σ²
-        d = (self._C[None] - y[:, None]) * (2.0 * self._isig)   # (N, D, 2)
-        return f, np.einsum("nj,ji,njk->nik", phi, self._W, d)
+    def _u(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The speed profile u(θ) and u'(θ)."""
+        S, s, k = self._cfg.speed_harmonics, self.arrays["speed"], self._ks
+        kt = theta[:, None] * k
+        cs, sn = np.cos(kt), np.sin(kt)
+        a, b = s[1:S + 1], s[S + 1:]
+        return s[0] + cs @ a + sn @ b, sn @ (-k * a) + cs @ (k * b)
 
     def _surface(self, y: np.ndarray, phi: np.ndarray):
         """h (N, m) and ∇h (N, m, 2)."""
@@ -227,26 +235,29 @@ class PeriodicField:
         grad = np.einsum("nj,jm,njk->nmk", phi, self._U, (self._C[None] - y[:, None]) * (2.0 * self._isig))
         return h, grad
 
-    def _uncorrected(self, y: np.ndarray, phi: np.ndarray, need_J: bool):
-        """f3, f4 (as above), g, q and — when ``need_J`` — λmax of J + Jᵀ, J = ∂(f3 + f4)/∂y."""
+    def _uncorrected(self, y: np.ndarray, need_J: bool):
+        """f3, f4 (as above), g, q and — when ``need_J`` (star-shaped g) — λmax of J + Jᵀ,
+        J = ∂(f3 + f4)/∂y."""
         c = self._cfg
         g, q, H = self._g(y, need_J)
-        f, Jf = self._f(y, phi, need_J)
+        x = (self.phi.apply(y, jacobian=False)[0] if len(self.phi) else y) - self._p
+        theta = np.arctan2(x[:, 1], x[:, 0])
+        u, du_dtheta = self._u(theta)
         m = np.sqrt((q * q).sum(-1) + c.eps ** 2)
         tau = (q @ _ROT.T) / m[:, None]
-        a = (tau * f).sum(-1)
-        speed = c.direction * (c.v_min + _softplus(c.direction * a))
+        speed = c.direction * (c.v_min + _softplus(u))
         e = g - c.delta
         phi_e = e / np.sqrt(1 + e * e)
         f3 = speed[:, None] * tau
         f4 = -(phi_e * c.b / m)[:, None] * q
         if not need_J:
             return f3, f4, g, q, None
-        # product rule; every (N, 2, 2) tensor is indexed [n, i, j] = ∂(component i)/∂y_j
+        # product rule; every (N, 2, 2) tensor is indexed [n, i, j] = ∂(component i)/∂y_j (Φ = id)
+        r2 = np.maximum((x * x).sum(1), 1e-300)
+        du = (du_dtheta / r2)[:, None] * (x @ _ROT.T)             # ∇θ = J⊥x / |x|²
         dm = np.einsum("ni,nij->nj", q, H) / m[:, None]
         dtau = np.einsum("ik,nkj->nij", _ROT, H) / m[:, None, None] - tau[:, :, None] * dm[:, None, :] / m[:, None, None]
-        da = np.einsum("ni,nij->nj", f, dtau) + np.einsum("ni,nij->nj", tau, Jf)
-        dspeed = _sigmoid(c.direction * a)[:, None] * da
+        dspeed = (c.direction * _sigmoid(u))[:, None] * du
         dphi = (1 + e * e) ** -1.5
         n = q / m[:, None]
         dn = H / m[:, None, None] - n[:, :, None] * dm[:, None, :] / m[:, None, None]
@@ -256,10 +267,10 @@ class PeriodicField:
         lam = 0.5 * (S[:, 0, 0] + S[:, 1, 1]) + np.sqrt(0.25 * (S[:, 0, 0] - S[:, 1, 1]) ** 2 + S[:, 0, 1] ** 2)
         return f3, f4, g, q, lam
 
-    def _planar(self, y: np.ndarray, phi: np.ndarray):
+    def _planar(self, y: np.ndarray):
         """ż01 (N, 2) with the contraction correction of eq. 21'."""
         c = self._cfg
-        f3, f4, g, q, lam = self._uncorrected(y, phi, c.contraction != "off")
+        f3, f4, g, q, lam = self._uncorrected(y, c.contraction != "off")
         if c.contraction == "off":
             return f3 + f4
         T = (q * (f3 + f4)).sum(-1) + (lam - c.varsigma) * g
@@ -272,7 +283,7 @@ class PeriodicField:
             raise ValueError("periodic model: the contraction index needs the star-shaped g (maps 0)")
         z = self._check(z)
         y = z[:, :2]
-        f3, f4, g, q, lam = self._uncorrected(y, self._units(y), True)
+        f3, f4, g, q, lam = self._uncorrected(y, True)
         return (q * (f3 + f4)).sum(-1) / g + lam
 
     def _check(self, z: np.ndarray) -> np.ndarray:
@@ -287,11 +298,10 @@ class PeriodicField:
         if z.shape[0] == 1 and self._cfg.contraction == "off":
             return self.velocity_one(z[0])[None]
         y = z[:, :2]
-        phi = self._units(y)
-        v = self._planar(y, phi)
+        v = self._planar(y)
         if self.dim == 2:
             return v
-        h, gh = self._surface(y, phi)
+        h, gh = self._surface(y, self._units(y))
         return np.concatenate([v, np.einsum("nki,ni->nk", gh, v) - self._cfg.gamma * (z[:, 2:] - h)], 1)
 
     def velocity_one(self, z: np.ndarray) -> np.ndarray:
@@ -303,32 +313,34 @@ class PeriodicField:
         x0 -= float(self._p[0])
         x1 -= float(self._p[1])
         r2 = x0 * x0 + x1 * x1
+        F = float(self.arrays["coef"][0])
+        u = float(self.arrays["speed"][0])
+        F1 = 0.0
         if r2 > 0:
             r = math.sqrt(r2)
-            zk = np.cumprod(np.full(len(self._k), complex(x0 / r, x1 / r)))   # e^{ikθ}
-            F = float(self.arrays["coef"][0]) + float((zk @ self._Fw).real)
-            F1 = float((zk @ self._Fwd).real)
-        else:
-            F, F1 = float(self.arrays["coef"][0]), 0.0
+            zk = np.cumprod(np.full(self._powers, complex(x0 / r, x1 / r)))   # e^{ikθ}
+            K, S = self._cfg.harmonics, self._cfg.speed_harmonics
+            F += float((zk[:K] @ self._Fw).real)
+            F1 = float((zk[:K] @ self._Fwd).real)
+            u += float((zk[:S] @ self._uw).real)
         E = math.exp(-2.0 * F)
         g = r2 * E
         u0, u1 = x0 + F1 * x1, x1 - F1 * x0                   # x − F' J⊥x
         a0, a1 = 2.0 * E * u0, 2.0 * E * u1                   # ∇g★
         q0, q1 = j00 * a0 + j10 * a1, j01 * a0 + j11 * a1     # Jᵀ ∇g★
-        yv = np.asarray(z[:2], dtype=np.float64)
-        e = self._C2.T @ yv
-        e -= self._cc
-        e -= (y0 * y0 + y1 * y1) * self._isig
-        phi = np.exp(e)
-        f0, f1 = (phi @ self._W + self._w0).tolist()
         m = math.sqrt(q0 * q0 + q1 * q1 + c.eps ** 2)
         t0, t1 = -q1 / m, q0 / m
-        s = c.direction * (c.v_min + _softplus1(c.direction * (t0 * f0 + t1 * f1)))
+        s = c.direction * (c.v_min + _softplus1(u))
         err = g - c.delta
         k4 = err / math.sqrt(1.0 + err * err) * c.b / m
         v0, v1 = s * t0 - k4 * q0, s * t1 - k4 * q1
         if self.dim == 2:
             return np.array([v0, v1])
+        yv = np.asarray(z[:2], dtype=np.float64)
+        e = self._C2.T @ yv
+        e -= self._cc
+        e -= (y0 * y0 + y1 * y1) * self._isig
+        phi = np.exp(e)
         d = (self._C - yv) * (2.0 * self._isig)               # (D, 2)
         h = phi @ self._U + self._c
         gh = (self._U * phi[:, None]).T @ d                   # (m, 2)
@@ -492,9 +504,9 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
        the loop (the longest demo's last revolution, low-passed);
     2. Φ and the star centre p (``learn.unbend.unbend``: the identity when the loop is star-shaped);
     3. F by ridge least squares of the on-cycle samples' log-radius about p in Φ's coordinates;
-    4. the speed floor v_min (a fraction of the slowest on-cycle speed), then f's output layer W by
-       ridge regression so that v_min + softplus(σ τ·f) is the demonstrated speed along the level sets,
-       and the surfaces h_k by ridge regression of the extra coordinates;
+    4. the speed floor v_min (a fraction of the slowest on-cycle speed), then the speed profile u(θ)
+       so that v_min + softplus(u) is the demonstrated on-cycle speed along the level sets (ridge in u,
+       then Gauss-Newton in slowness), and the surfaces h_k by ridge regression of the extra coordinates;
     5. b from the demos' approach: their normal speed ≈ φ(g − δ) b where they are off the cycle;
     6. (contraction requested without ς) ς just above the contraction index on the demos and the cycle.
     At most ``max_samples`` evenly strided samples enter the regressions (neighbouring samples at
@@ -538,43 +550,60 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
     sp_on = np.linalg.norm(Vel[on, :2], axis=1)
     v_min = float(max(0.3 * np.percentile(sp_on, 5), 1e-3 * np.median(sp_on)))
     stride = max(1, int(math.ceil(len(Z) / max_samples)))
-    Zs, Vs = Z[::stride], Vel[::stride]
+    Zs, Vs, on_s = Z[::stride], Vel[::stride], on[::stride]
     D = min(cfg.units, len(Zs))
-    centres = Zs[np.linspace(0, len(Zs) - 1, D).round().astype(int), :2]
+    S = cfg.speed_harmonics
     cfg = PeriodicConfig.from_dict({**asdict(cfg), "v_min": v_min, "units": D})
-    blank = {"coef": coef, "C": centres, "W": np.zeros((D, 2)), "w0": np.zeros(2),
-             **({"U": np.zeros((D, d - 2)), "c": np.zeros(d - 2)} if d > 2 else {}), **phi_map.arrays()}
+    blank = {"coef": coef, "speed": np.zeros(2 * S + 1), **phi_map.arrays()}
+    if d > 2:
+        blank.update(C=Zs[np.linspace(0, len(Zs) - 1, D).round().astype(int), :2], U=np.zeros((D, d - 2)),
+                     c=np.zeros(d - 2))
     field = PeriodicField(cfg, blank)
     Ys = Zs[:, :2]
-    P = field._units(Ys)
     g, q, _ = field._g(Ys, False)
     qn = np.linalg.norm(q, axis=1)
     m = np.sqrt(qn ** 2 + cfg.eps ** 2)
     that = (q @ _ROT.T) / np.maximum(qn, 1e-300)[:, None]            # unit tangent of the level set
-    along = direction * (that * Vs[:, :2]).sum(1) * m / np.maximum(qn, 1e-300)
-    target = _softplus_inverse(np.maximum(along - v_min, 0.02 * np.median(sp_on)))
-    # σ τ·f = Σ_j φ_j (σ τ·W_j) + σ τ·w0, with τ = that |q|/m: linear in (W, w0)
-    tau = direction * that * (qn / m)[:, None]
-    A = np.concatenate([P * tau[:, :1], P * tau[:, 1:], tau], 1)
-    lam = cfg.ridge * len(A)
-    AtA = A.T @ A + lam * np.eye(A.shape[1])
-    sol = np.linalg.solve(AtA, A.T @ target)
-    # ... then Gauss-Newton on the speeds themselves: the demos' speeds are noisy (finite differences
-    # of noisy positions) and softplus⁻¹ is concave, so the fit in u alone comes out slow (Jensen)
-    goal = along - v_min
-    for _ in range(4):
-        u = A @ sol
-        sg = _sigmoid(u)
-        J = A * sg[:, None]
-        H = J.T @ J + lam * np.eye(A.shape[1])
-        sol = sol + np.linalg.solve(H, J.T @ (goal - _softplus(u)) - lam * sol)
-    W = np.stack([sol[:D], sol[D:2 * D]], 1)
-    w0 = sol[2 * D:]
-    arrays = {**blank, "W": W, "w0": w0}
+    # the speed along the level set the flow must have: |f3| = (v_min + softplus(u)) |q|/m
+    along = (direction * (that * Vs[:, :2]).sum(1) * m / np.maximum(qn, 1e-300))[on_s]
+    xs = (phi_map.apply(Ys[on_s], jacobian=False)[0] - p)
+    A = _fourier_design(np.arctan2(xs[:, 1], xs[:, 0]), S)
+    k = np.arange(1, S + 1, dtype=np.float64)
+    reg = cfg.ridge * len(A) * np.concatenate([[0.0], k ** 2, k ** 2])      # against ringing between samples
+    floor = v_min + 0.02 * float(np.median(sp_on))
+    sol = np.linalg.solve(A.T @ A + np.diag(reg), A.T @ _softplus_inverse(np.maximum(along, floor) - v_min))
+    # ... then Gauss-Newton on the slowness 1/speed weighted by the speed (= by arclength), so that the
+    # period ∮ ds / speed is what comes out right; in u alone the fit is slow (the demos' speeds are
+    # finite differences of noisy positions, softplus⁻¹ is concave: Jensen)
+    goal = np.maximum(along, floor)
+    wt = np.sqrt(goal)
+    scale = float(np.median(goal)) ** -3                 # keeps the ridge in the units of the first fit
+
+    def gauss_newton(sol: np.ndarray, goal: np.ndarray, steps: int) -> np.ndarray:
+        for _ in range(steps):
+            u = A @ sol
+            s_hat = v_min + _softplus(u)
+            res = wt * (1.0 / goal - 1.0 / s_hat)
+            J = (wt * _sigmoid(u) / s_hat ** 2)[:, None] * A             # ∂res/∂sol
+            sol = sol - np.linalg.solve(J.T @ J + scale * np.diag(reg), J.T @ res + scale * reg * sol)
+        return sol
+
+    sol = gauss_newton(sol, goal, 5)
+    # the period itself: where the loop is sharp the profile cannot follow every slow-down, so the
+    # speeds are scaled (twice) until the learned period is the demonstrated one, measured from the
+    # demos' returns to one point of the loop
+    demo_period = _loop_period(z, t, loop)
+    for _ in range(2 if math.isfinite(demo_period) else 0):
+        ratio = PeriodicField(cfg, {**blank, "speed": sol}).period() / demo_period
+        goal = goal * ratio
+        sol = gauss_newton(sol, goal, 3)
+    arrays = {**blank, "speed": sol}
     if d > 2:
+        P = field._units(Ys)
         B = np.concatenate([P, np.ones((len(P), 1))], 1)
-        S = np.linalg.solve(B.T @ B + lam * np.eye(D + 1), B.T @ Zs[:, 2:])
-        arrays.update(U=S[:D], c=S[D])
+        lam = cfg.ridge * len(B)
+        Sol = np.linalg.solve(B.T @ B + lam * np.eye(D + 1), B.T @ Zs[:, 2:])
+        arrays.update(U=Sol[:D], c=Sol[D])
 
     # 5. b from the demos' approach: normal speed ≈ −φ(g − δ) b where the demos are off the cycle
     vn = -(Vs[:, :2] * q).sum(1) / np.maximum(qn, 1e-300)
@@ -598,23 +627,33 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
             "iterations": 0, "loss": float(np.mean(((pred - Vel) ** 2).sum(1)) / np.mean((Vel ** 2).sum(1))),
             "vrmse": float(np.sqrt(((pred - Vel) ** 2).sum(1).mean())),
             "cycle_rms": float(np.sqrt(np.mean((0.5 * np.log(field._star_g(x_on, False)[0])) ** 2))),
-            "period": field.period(), "demo_period": _demo_period(z, t, hub),
+            "period": field.period(), "demo_period": demo_period,
             "direction": direction, "centre": field.centre.tolist(), "star_quality": quality,
             "maps": len(phi_map), "v_min": v_min, "b": b0,
             "contraction": cfg.contraction, "varsigma": cfg.varsigma}
     return field, info
 
 
-def _demo_period(z: list[np.ndarray], t: list[np.ndarray], c0: np.ndarray) -> float:
-    """Mean time per revolution over the demos' on-cycle parts."""
-    periods = []
+def _loop_period(z: list[np.ndarray], t: list[np.ndarray], loop: np.ndarray) -> float:
+    """The demonstrated period: each demo's samples near the loop (within 5 % of its size, past its
+    first half revolution) projected onto the loop's arclength phase, the phase's rate by least squares,
+    one period per demo, averaged weighted by the time each demo spent on the loop."""
+    from scipy.spatial import cKDTree
+
+    n = len(loop)
+    size = float((loop.max(0) - loop.min(0)).max())
+    tree = cKDTree(loop)
+    periods, weights = [], []
     for zi, ti in zip(z, t):
-        y = zi[:, :2] - c0
-        m = _on_cycle_mask(y)
-        ang = np.unwrap(np.arctan2(y[m, 1], y[m, 0]))
-        if len(ang) > 2 and abs(ang[-1] - ang[0]) > np.pi:
-            periods.append((ti[m][-1] - ti[m][0]) * 2 * np.pi / abs(ang[-1] - ang[0]))
-    return float(np.mean(periods)) if periods else float("nan")
+        dist, idx = tree.query(zi[:, :2])
+        revs = np.unwrap(2 * np.pi * idx / n) / (2 * np.pi)
+        keep = (dist < 0.05 * size) & (np.abs(revs - revs[0]) >= 0.5)
+        if keep.sum() < 10 or np.ptp(revs[keep]) < 0.5:
+            continue
+        slope = np.polyfit(ti[keep], revs[keep], 1)[0]
+        periods.append(1.0 / abs(slope))
+        weights.append(float(np.ptp(ti[keep])))
+    return float(np.dot(periods, weights) / np.sum(weights)) if periods else math.nan
 
 
 __all__ = ["PeriodicConfig", "PeriodicField", "fit_periodic", "CONTRACTION_FORMS"]

@@ -13,7 +13,7 @@ ray, without moving anything along the rays::
   η = ∫(h' − 1) is a trigonometric polynomial of degree 2M computed from P exactly
   (``_eta_coefficients``) — a stored map cannot be non-monotone, whatever its numbers;
 * ``β(r) ∈ [0, 1]`` is 0 for r ≤ ρ₀ (the map is the identity about O), 1 on [ρ₁, ρ₂] (where the
-  bay's loop lies), 0 again for r ≥ ρ₃ (the identity far away; C² quintic steps in between).
+  bay's loop lies), 0 again for r ≥ ρ₃ (the identity far away; C² quintic steps in log r between).
 
 For every r, ``θ ↦ θ + β η(θ)`` has derivative ``(1 − β) + β h'(θ) > 0``: a diffeomorphism of each
 circle about O onto itself, so A is a C² diffeomorphism of the plane onto itself with
@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 
 STAR_GOOD = 0.15       # a loop whose star quality (see star_quality) reaches this is left alone
-MAX_MAPS = 3           # bays unbent at most
+MAX_MAPS = 4           # bays unbent at most
 HARMONICS = 8          # M, degree of P (η has degree 2M)
 FLOOR = 0.05           # ε in h' = (P² + ε)/mean(P² + ε): the strongest squeeze is about ε/mean
+MAX_CONDITION = 10.0   # Φ's largest condition number over the loop's box doubled (a stiff flow otherwise)
 
 
 def _smoothstep(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -90,11 +91,15 @@ class AngularMap:
             object.__setattr__(self, name, v)
 
     def beta(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """β(r) and β'(r)."""
+        """β(r) and β'(r): quintic steps in log r (so the shear r β' η they add is scale-free,
+        at most 1.875 |η| / ln(ρ₁/ρ₀) on the way up and 1.875 |η| / ln(ρ₃/ρ₂) on the way down)."""
         r0, r1, r2, r3 = self.rho
-        up, dup = _smoothstep((r - r0) / (r1 - r0))
-        dn, ddn = _smoothstep((r - r2) / (r3 - r2))
-        return up * (1.0 - dn), dup / (r1 - r0) * (1.0 - dn) - up * ddn / (r3 - r2)
+        lr = np.log(np.maximum(r, 1e-300))
+        l01, l23 = math.log(r1 / r0), math.log(r3 / r2)
+        up, dup = _smoothstep((lr - math.log(r0)) / l01)
+        dn, ddn = _smoothstep((lr - math.log(r2)) / l23)
+        inv = 1.0 / np.maximum(r, 1e-300)
+        return up * (1.0 - dn), (dup / l01 * (1.0 - dn) - up * ddn / l23) * inv
 
     def eta(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """η(θ) and η'(θ)."""
@@ -134,10 +139,12 @@ class AngularMap:
         zk = np.cumprod(np.full(len(self._k), complex(d0 / r, d1 / r)))      # e^{ikθ}, k = 1..2M
         e = float((zk @ self._w).real) + self.shift          # Σ ea cos + eb sin + shift
         de = float((zk @ self._wd).real)
-        x = min(max((r - r0) / (r1 - r0), 0.0), 1.0)
-        w = min(max((r - r2) / (r3 - r2), 0.0), 1.0)
-        up, dup = x * x * x * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2 / (r1 - r0)
-        dn, ddn = w * w * w * (10 - 15 * w + 6 * w * w), 30 * w * w * (1 - w) ** 2 / (r3 - r2)
+        lr = math.log(r)
+        l01, l23 = math.log(r1 / r0), math.log(r3 / r2)
+        x = min(max((lr - math.log(r0)) / l01, 0.0), 1.0)
+        w = min(max((lr - math.log(r2)) / l23, 0.0), 1.0)
+        up, dup = x * x * x * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2 / (l01 * r)
+        dn, ddn = w * w * w * (10 - 15 * w + 6 * w * w), 30 * w * w * (1 - w) ** 2 / (l23 * r)
         be, dbe = up * (1 - dn), dup * (1 - dn) - up * ddn
         t2 = th + be * e
         c2, s2 = math.cos(t2), math.sin(t2)
@@ -311,10 +318,11 @@ def _extents(loop: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _squeeze_map(loop: np.ndarray, O: np.ndarray, reach: float, target: float, hole: float, anchor: int,
-                 harmonics: int = HARMONICS, floor: float = FLOOR, smooth: float = math.radians(12.0)) -> AngularMap | None:
+                 fade: float = 3.0, harmonics: int = HARMONICS, floor: float = FLOOR,
+                 smooth: float = math.radians(12.0)) -> AngularMap | None:
     """The map about O that squeezes the sector the loop's points within ``reach`` of O occupy to
-    ``target`` radians (the free sector widened to match), acting between 0.3 and 0.85 × ``hole``
-    (O's distance to the loop) and fading out between ``reach`` and 1.5 × ``reach``. ``anchor``
+    ``target`` radians (the free sector widened to match), acting between 0.15 and 0.85 × ``hole``
+    (O's distance to the loop) and fading out between ``reach`` and ``fade`` × ``reach``. ``anchor``
     says which direction stays in place: 0 the sector's middle, −1 / +1 one of its edges."""
     near = loop[np.linalg.norm(loop - O, axis=1) <= reach]
     occ = _occupied(near, O) if len(near) > 3 else None
@@ -331,19 +339,51 @@ def _squeeze_map(loop: np.ndarray, O: np.ndarray, reach: float, target: float, h
     # P: the first M harmonics of √(density − ε) (least squares on the even grid = the Fourier sums)
     F = np.fft.rfft(np.sqrt(np.maximum(dens - floor, 0.0))) / len(th) * np.exp(-1j * math.pi * np.arange(len(th) // 2 + 1))
     P = np.r_[F[0].real, 2 * F[1:harmonics + 1].real, -2 * F[1:harmonics + 1].imag]
-    rho = np.array([0.3 * hole, 0.85 * hole, max(reach, 0.85 * hole), 1.5 * max(reach, 0.85 * hole)])
+    r2 = max(reach, 0.85 * hole)
+    rho = np.array([0.15 * hole, 0.85 * hole, r2, fade * r2])
     m = AngularMap(O, rho, P, 0.0, floor)
     fixed = free_mid + math.pi + anchor * 0.5 * extent * 0.9          # the direction left in place
     return AngularMap(O, rho, P, float(-m.eta(np.array([fixed]))[0][0]), floor)
 
 
+def _band_reach(loop: np.ndarray, O: np.ndarray, rays: int = 180) -> float | None:
+    """How far from O the band that wraps round it reaches: along the rays from O whose first crossing
+    of the loop is near the closest one (the bay's own wall), the largest second crossing."""
+    th = np.linspace(-math.pi, math.pi, rays, endpoint=False)
+    u = np.stack([np.cos(th), np.sin(th)], 1)
+    a = loop - O
+    e = np.roll(a, -1, 0) - a
+    den = u[:, None, 0] * e[None, :, 1] - u[:, None, 1] * e[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (a[None, :, 0] * e[None, :, 1] - a[None, :, 1] * e[None, :, 0]) / den
+        s = (a[None, :, 0] * u[:, None, 1] - a[None, :, 1] * u[:, None, 0]) / den
+    t = np.sort(np.where((s >= 0) & (s < 1) & (t > 0) & np.isfinite(t), t, np.inf), axis=1)
+    if t.shape[1] < 2:
+        return None
+    wall = np.isfinite(t[:, 1]) & (t[:, 0] < 1.25 * t[:, 0].min())
+    return float(1.1 * t[wall, 1].max()) if wall.any() else None
+
+
+def _condition(J: np.ndarray) -> np.ndarray:
+    """Condition numbers of 2 × 2 matrices (N, 2, 2)."""
+    fro = (J * J).sum((1, 2))
+    det = np.abs(J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0])
+    s = np.sqrt(np.maximum(fro * fro - 4 * det * det, 0.0))
+    return np.sqrt((fro + s) / np.maximum(fro - s, 1e-300))
+
+
 def unbend(loop: np.ndarray, max_maps: int = MAX_MAPS) -> tuple[Unbending, np.ndarray, float]:
     """Φ for ``loop`` (n, 2, closed, roughly evenly sampled): (Φ, the star centre p in Φ's
     coordinates, the star quality of Φ(loop) about p). Φ is the identity when the loop is already
-    star-shaped with quality ≥ ``STAR_GOOD``."""
+    star-shaped with quality ≥ ``STAR_GOOD``. A candidate map is kept only if Φ's condition number
+    stays below ``MAX_CONDITION`` over the loop's box doubled (where the flow must not be stiff)."""
     from scipy.spatial import cKDTree
 
     loop = np.asarray(loop, dtype=np.float64)
+    lo, hi = loop.min(0), loop.max(0)
+    box = np.stack(np.meshgrid(*(np.linspace(m - s, m + s, 21) for m, s in zip(0.5 * (lo + hi), hi - lo))),
+                   -1).reshape(-1, 2)
+    box_J = np.broadcast_to(np.eye(2), (len(box), 2, 2)).copy()
     maps: list[AngularMap] = []
     P = loop
     q, p = best_star_centre(P)
@@ -360,20 +400,26 @@ def unbend(loop: np.ndarray, max_maps: int = MAX_MAPS) -> tuple[Unbending, np.nd
         order = np.argsort(-(hole[deep] * (extents[deep] - math.pi)))[:4]
         best = (q, None, None)
         for O, h in zip(grid[deep][order], hole[deep][order]):
-            far = float(np.linalg.norm(P - O, axis=1).max())
-            for reach in (3.0 * h, 5.0 * h, 1.15 * far):
-                for target in (math.pi / 2, 2 * math.pi / 3):
+            far = 1.15 * float(np.linalg.norm(P - O, axis=1).max())
+            band = _band_reach(coarse, O)
+            reaches = [(3.0 * h, 3.0), (5.0 * h, 3.0), (far, 20.0)] + ([(band, 3.0), (1.3 * band, 3.0)] if band else [])
+            for reach, fade in reaches:
+                for target in (math.pi / 3, math.pi / 2, 2 * math.pi / 3):
                     for anchor in (0, -1, 1):
-                        m = _squeeze_map(P, O, min(reach, 1.15 * far), target, h, anchor)
+                        m = _squeeze_map(P, O, min(reach, far), target, h, anchor, fade=fade)
                         if m is None:
                             continue
-                        P2 = m.apply(coarse, jacobian=False)[0]
-                        q2, _ = best_star_centre(P2, n=20)
-                        if q2 > best[0]:
-                            best = (q2, m, P2)
+                        q2, _ = best_star_centre(m.apply(coarse, jacobian=False)[0], n=20)
+                        if q2 <= best[0]:
+                            continue
+                        Jm = m.apply(box, jacobian=True)[1] @ box_J
+                        if _condition(Jm).max() <= MAX_CONDITION:
+                            best = (q2, m, Jm)
         if best[1] is None or best[0] < q + 0.01:
             break
         maps.append(best[1])
+        box = best[1].apply(box, jacobian=False)[0]
+        box_J = best[2]
         P = best[1].apply(P, jacobian=False)[0]
         q, p = best_star_centre(P)
     return Unbending(maps), p, q
