@@ -9,16 +9,20 @@ V > 0, V̇ = ∇V·ż < 0 and ∇V·z > 0 (no spurious critical point of V); ż(
 at most ``SPEED_LIMIT``× the fastest demonstrated speed; every start of the lasa-v1 grid ends within
 1 mm of the target after ``CHECK_HORIZON`` (20) mean demo durations.
 
-Periodic: V̇ ≤ 0 on the samples; no equilibrium on the learned cycle (minimum speed along it at
-least 5% of its mean speed); 100 random starts reach the cycle (1% of its size) within 10 periods.
-The largest speed in the box is reported for both kinds; it is judged (``SPEED_LIMIT``) only for
-point-to-point models, whose speed is bounded by construction — a periodic model's pull towards the
-cycle grows with the distance from it, and serving clamps commands anyway.
+Periodic: V̇ ≤ 0 on the samples; ∇g ≠ 0 on them (no equilibrium but the centre) and, when g is
+warped, det ∂Φ/∂y > 0 (Φ a diffeomorphism: the guarantee of ``learn.periodic``); no equilibrium on
+the learned cycle (minimum speed along it at least 5% of its mean speed); 100 random starts reach
+the cycle (1% of its size) within 10 periods. The largest speed in the box is reported for both
+kinds; it is judged (``SPEED_LIMIT``) only for point-to-point models, whose speed is bounded by
+construction — a periodic model's pull towards the cycle is bounded too, but serving clamps anyway.
 
-``fast=True`` is the same check, smaller (``FAST``: 10 000 samples, a 4-per-axis grid, 20 random
-starts): what a policy runs before it swaps a model in. It stops at the first batch of 2000 samples
-that fails a row, and skips the rollouts once refused — a bad model is refused in milliseconds, a
-good one passes in well under a second.
+``fast=True`` is what a policy runs before it swaps a model in: a **sound subset** of the full
+check, so that a model the full check passes is never refused by it. Every test it makes, the full
+check makes too, the same way: its box samples are the first 10 000 of the full check's stream (its
+near-target samples are the same 2000), its grid starts are every third of the full 10-per-axis
+grid (4 per axis, corners included), integrated with the same step and horizon, and its 20 random
+cycle starts are the first 20 of the full check's 100. It stops at the first batch of 2000 samples
+that fails a row, and skips the rollouts once refused: a bad model is refused in milliseconds.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from learn.fit import learned_cycle, one_mm
-from learn.metrics import box_convergence, cycle_reach, cycle_size
+from learn.metrics import box_convergence, cycle_reach, cycle_size, grid_starts
 from learn.motion import LearnedMotion
 from learn.rollout import task_velocity
 
@@ -39,16 +43,20 @@ CHECK_HORIZON = 20.0        # grid starts integrated for this many mean demo dur
                             # the check asks whether every start gets there, the benchmark how soon)
 
 
+NEAR_TARGET = 2000          # samples close to the target (point-to-point), both forms
+GRID = 10                   # grid starts per axis (point-to-point), the full form
+MAX_STEPS = 500             # RK4 steps per 5 demo durations of the grid rollout, both forms
+
+
 @dataclass(frozen=True)
 class CheckSize:
     samples: int            # uniform samples over the 10x box (cap)
-    grid: int               # grid starts per axis (point-to-point)
-    max_steps: int          # RK4 steps per 5 demo durations of the grid rollout
+    grid_stride: int        # every grid_stride-th start of the GRID-per-axis grid along each axis
     cycle_starts: int       # random starts that must reach the cycle (periodic)
 
 
-FULL = CheckSize(samples=100_000, grid=10, max_steps=500, cycle_starts=100)
-FAST = CheckSize(samples=10_000, grid=4, max_steps=125, cycle_starts=20)
+FULL = CheckSize(samples=100_000, grid_stride=1, cycle_starts=100)
+FAST = CheckSize(samples=10_000, grid_stride=3, cycle_starts=20)
 
 
 @dataclass
@@ -91,15 +99,17 @@ def _data_box(motion: LearnedMotion) -> tuple[np.ndarray, np.ndarray]:
     return motion.target_task - motion.scale, motion.target_task + motion.scale
 
 
-def _samples(motion: LearnedMotion, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform samples (normalised) over the data box scaled 10× about its centre."""
+def _samples(motion: LearnedMotion, n: int, seed: int) -> np.ndarray:
+    """Uniform samples (normalised) over the data box scaled 10× about its centre; a stream of its
+    own (seeded), so that the first n of a longer draw are the same n points."""
     lo, hi = _data_box(motion)
     lo, hi = (lo - motion.target_task) / motion.scale, (hi - motion.target_task) / motion.scale
     mid, half = 0.5 * (lo + hi), 0.5 * np.maximum(hi - lo, 1e-3)
-    return mid + 10.0 * half * (2.0 * rng.random((n, len(lo))) - 1.0)
+    return mid + 10.0 * half * (2.0 * np.random.default_rng(seed).random((n, len(lo))) - 1.0)
 
 
-def _near_target(k: int, n: int, rng: np.random.Generator) -> np.ndarray:
+def _near_target(k: int, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng([seed, 1])
     u = rng.normal(size=(n, k))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     return u * 10.0 ** rng.uniform(-6, -2, size=(n, 1))
@@ -114,15 +124,14 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
     """Verify the stability conditions of ``motion`` numerically (see the module doc)."""
     size = FAST if fast else FULL
     samples = min(samples, size.samples) if fast else samples
-    rng = np.random.default_rng(seed)
     field_ = motion.field
     k = field_.dim
-    z = _samples(motion, samples, rng)
+    z = _samples(motion, samples, seed)
     if motion.kind == "discrete":
-        z = np.vstack([z, _near_target(k, 2000, rng)])
+        z = np.vstack([z, _near_target(k, NEAR_TARGET, seed)])
     z = z[np.linalg.norm(z, axis=1) > 1e-9]          # the target itself is not a test point
     report = CheckReport(kind=motion.kind, samples=len(z))
-    vdot_bad = radial_bad = v_bad = 0
+    vdot_bad = radial_bad = v_bad = grad_bad = det_bad = 0
     worst_vdot, worst_radial, max_speed, finite = -math.inf, math.inf, 0.0, True
     demo_speed = float((motion.metadata.get("data") or {}).get("speed_max") or 0.0)
     speed_bound = SPEED_LIMIT * demo_speed if motion.kind == "discrete" and demo_speed > 0 else math.inf
@@ -146,9 +155,17 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
             else:
                 # V̇ ≤ 0 up to round-off (V̇ = 0 on the cycle itself)
                 vdot_bad += int(np.sum(~(vdot_rel <= 1e-9)))
+                grad_g = getattr(field_, "g_grad", None)
+                if grad_g is not None:          # ∇g ≠ 0 away from the centre: no other equilibrium
+                    off = np.linalg.norm(zc[:, :2] - field_.centre, axis=1) > 1e-6
+                    grad_bad += int(np.sum(~(np.linalg.norm(grad_g(zc[off]), axis=1) > 0)))
+                det = getattr(field_, "warp_jacobian_det", None)
+                if det is not None:
+                    det_bad += int(np.sum(~(det(zc) > 0)))
             worst_vdot = max(worst_vdot, float(np.nanmax(vdot_rel)))
             max_speed = max(max_speed, float(np.nanmax(speed)) * motion.scale)
-            if fast and (not finite or vdot_bad or radial_bad or v_bad or max_speed > speed_bound):
+            if fast and (not finite or vdot_bad or radial_bad or v_bad or grad_bad or det_bad
+                         or max_speed > speed_bound):
                 break                  # refused already: the other samples would only cost time
     report.samples = n
     units = motion.metadata.get("units") or "units"
@@ -162,6 +179,10 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
         report.add("|xdot(target)|", f"{v0:.2e} {units}/s", "<= 1e-9 x scale", v0 <= 1e-9 * motion.scale)
     else:
         report.add("dV/dt <= 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
+        if getattr(field_, "g_grad", None) is not None:
+            report.add("grad g != 0 off the centre", f"{n - grad_bad}/{n}", "all samples", grad_bad == 0 and finite)
+        if getattr(field_, "warp_jacobian_det", None) is not None:
+            report.add("det dPhi/dy > 0", f"{n - det_bad}/{n}", "all samples", det_bad == 0 and finite)
     if motion.kind == "periodic":
         # the normal pull grows with the distance from the cycle (f4 ∝ (g − δ)∇g); far from the data
         # the speed is large by design and the serving side clamps it: reported, not judged
@@ -180,14 +201,30 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
     return report
 
 
+def check_starts(lo: np.ndarray, hi: np.ndarray, size: CheckSize) -> np.ndarray:
+    """The grid starts of the convergence row: the lasa-v1 grid of ``GRID`` per axis over the data box,
+    or — ``grid_stride`` > 1 — the sub-grid of every ``grid_stride``-th start along each axis (the last
+    one always kept, so the corners are in), i.e. the same points as in the full grid."""
+    starts = grid_starts(lo, hi, n=GRID)
+    if size.grid_stride == 1:
+        return starts
+    k = len(lo)
+    keep = np.unique(np.r_[np.arange(0, GRID, size.grid_stride), GRID - 1])
+    if k > 3:                              # seeded uniform starts (grid_starts for d > 3): the first ones
+        return starts[: len(keep) ** 3]
+    idx = np.stack(np.meshgrid(*([keep] * k), indexing="ij"), -1).reshape(-1, k)
+    return starts[np.ravel_multi_index(idx.T, (GRID,) * k)]
+
+
 def _grid_row(motion: LearnedMotion, report: CheckReport, size: CheckSize) -> None:
     data = motion.metadata.get("data") or {}
     lo, hi = _data_box(motion)
     duration = float(data.get("duration_mean") or 5.0)
     dt = float(data.get("dt_mean") or duration / 1000)
     tol = one_mm(motion.metadata.get("units"), motion.scale)
-    conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target_task, tol=tol, n=size.grid,
-                           horizon_factor=CHECK_HORIZON, max_steps=size.max_steps)   # full: 2000 RK4 steps
+    conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target_task, tol=tol,
+                           horizon_factor=CHECK_HORIZON, max_steps=MAX_STEPS,
+                           starts=check_starts(lo, hi, size))   # 2000 RK4 steps at most
     report.add("grid convergence", f"{100 * conv.fraction:.1f}% of {conv.starts}",
                f"100% within {tol:g} {motion.metadata.get('units') or ''}".rstrip(), conv.fraction == 1.0)
 
@@ -208,4 +245,4 @@ def _cycle_rows(motion: LearnedMotion, report: CheckReport, size: CheckSize) -> 
                f"all, within 1% of {cycle_size(cycle):.3g}", bool(reached.all()))
 
 
-__all__ = ["check", "CheckReport", "CheckRow", "CheckSize", "FULL", "FAST", "SPEED_LIMIT"]
+__all__ = ["check", "check_starts", "CheckReport", "CheckRow", "CheckSize", "FULL", "FAST", "SPEED_LIMIT"]

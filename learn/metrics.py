@@ -176,14 +176,16 @@ def grid_convergence(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequenc
 
 def box_convergence(velocity: VelocityFn, lo: np.ndarray, hi: np.ndarray, duration: float, dt: float,
                     target: np.ndarray, tol: float = 1.0, n: int = 10, max_steps: int = 1000,
-                    horizon_factor: float = 5.0) -> Convergence:
-    """Grid starts over [lo, hi] enlarged 20%, RK4 for ``horizon_factor`` (lasa-v1: 5) × ``duration``;
-    fraction within ``tol``.
+                    horizon_factor: float = 5.0, starts: np.ndarray | None = None) -> Convergence:
+    """Grid starts over [lo, hi] enlarged 20% (or the given ``starts``), RK4 for ``horizon_factor``
+    (lasa-v1: 5) × ``duration``; fraction within ``tol``.
 
-    The step is the mean demo step ``dt``, coarsened if needed to at most ``max_steps`` steps
-    (a 5x-duration horizon is then integrated in 1000 steps — ~5 demo steps each on LASA).
+    The step is the mean demo step ``dt``, coarsened if needed to at most ``max_steps`` steps per
+    5 durations (a 5x-duration horizon is then integrated in 1000 steps — ~5 demo steps each on LASA).
+    Each start is integrated on its own (the batch only shares the arithmetic), so a start's verdict
+    does not depend on which other starts are integrated with it.
     """
-    starts = grid_starts(lo, hi, n=n)
+    starts = grid_starts(lo, hi, n=n) if starts is None else np.asarray(starts, dtype=np.float64)
     horizon = horizon_factor * float(duration)
     steps = min(int(math.ceil(horizon / dt)), int(max_steps * horizon_factor / 5.0))
     target = np.asarray(target, dtype=np.float64)
