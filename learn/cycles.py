@@ -6,7 +6,13 @@ Shapes (``CYCLES``), all in metres, about 0.15-0.2 m across, centred away from t
 - ``bean``: a kidney shape, non-convex (its curvature changes sign on the dent) but star-shaped;
 - ``square``: a square with rounded, near-sharp corners (corner radius 8 % of the side);
 - ``horseshoe``: the outline of a 270° C-shaped band — *not* star-shaped about any point (every
-  interior point sees some ray cross the outline four times), the case a star-shaped g cannot hold.
+  interior point sees some ray cross the outline four times), the case a star-shaped g cannot hold;
+- ``thick_c``, ``kidney``, ``crescent``: more loops without a star centre (a fat C with a narrow
+  hole, a kidney whose dent is too deep, a moon with rounded tips) — ``NOT_STAR_SHAPED`` with the
+  horseshoe, the loops ``learn.unbend`` makes star-shaped;
+- ``s_band``, ``dumbbell``: loops with two bays (an S, two lobes and a waist), ``BEYOND_UNBENDING``:
+  the unbending maps do not reliably make them star-shaped and the periodic fit then refuses them
+  with a clear error (the S always, the dumbbell on some seeds; ``bench/results/experiments.md``).
 
 :func:`reference_cycle` gives the exact curve, arclength-sampled; :func:`make_cycle_demos` gives
 demonstrations as a human would record them: each starts off the cycle (alternately inside and
@@ -24,8 +30,9 @@ import numpy as np
 
 from learn.demos import Demos, validate
 
-CYCLES = ("ellipse", "bean", "square", "horseshoe", "thick_c", "kidney", "s_band")
-NOT_STAR_SHAPED = ("horseshoe", "thick_c", "kidney", "s_band")
+CYCLES = ("ellipse", "bean", "square", "horseshoe", "thick_c", "kidney", "crescent", "s_band", "dumbbell")
+NOT_STAR_SHAPED = ("horseshoe", "thick_c", "kidney", "crescent")     # no star centre; learn.unbend unbends them
+BEYOND_UNBENDING = ("s_band", "dumbbell")                           # no star centre; the fit refuses them
 
 _CENTRE = np.array([0.45, 0.05])      # where the shapes sit (m), like a spot on a table
 _PERIOD = 4.0                         # nominal time for one revolution (s)
@@ -222,7 +229,9 @@ def make_cycle_demos(name: str, n_demos: int = 3, loops: tuple[float, float] = (
                      noise: float = 0.0005, seed: int = 0, lifted: bool = False) -> Demos:
     """``n_demos`` demonstrations of cycle ``name`` (kind="periodic", metres, seconds).
 
-    Demo i starts off the cycle (even i inside at 45-70 % of the radius, odd i outside at 135-160 %),
+    Demo i starts off the cycle (even i inside at 45-70 % of the radius, odd i outside at 135-160 %;
+    for a non-star loop, where that start falls near another part of it, 9 % of the size off along
+    the normal),
     converges onto it (radial offset decaying with time constant ~0.12 of a period), and goes round
     ``U(loops)`` revolutions in total. ``noise`` is the std of white position noise (m).
     """
@@ -240,6 +249,7 @@ def make_cycle_demos(name: str, n_demos: int = 3, loops: tuple[float, float] = (
     hub = np.zeros(2) if abs(winding_numbers(np.zeros((1, 2)), curve[::10])[0]) > 0.5 else interior_point(curve)
     seg = np.linalg.norm(np.roll(curve, -1, axis=0) - curve, axis=1)
     length = seg.sum()
+    extent = float((curve.max(axis=0) - curve.min(axis=0)).max())
     # slow down in tight turns as people do: speed ∝ 1 / sqrt(1 + κ·L/8) (κ from the turning angle)
     tang = np.roll(curve, -1, axis=0) - curve
     turn = np.abs(np.angle(np.exp(1j * (np.arctan2(tang[:, 1], tang[:, 0])
@@ -266,10 +276,26 @@ def make_cycle_demos(name: str, n_demos: int = 3, loops: tuple[float, float] = (
         frac = phase0 + t / period                     # revolutions travelled (time-parametrised)
         tau = np.interp(np.mod(frac, 1.0) * _PERIOD, t_nodes, s_nodes)       # arclength reached
         base = np.stack([np.interp(tau, s_nodes, np.r_[curve[:, j], curve[0, j]]) for j in range(2)], axis=1)
-        start_factor = rng.uniform(0.45, 0.70) if i % 2 == 0 else rng.uniform(1.35, 1.60)
-        radial = 1.0 + (start_factor - 1.0) * np.exp(-t / (0.12 * period))
+        # a radial offset about the hub can land near another part of a non-star loop (a C's band is
+        # narrow, its caps run radially): draw again, and if no radial start is 7 % of the size off
+        # the curve, start 9 % of the size off along the curve's normal instead (inside or outside,
+        # as drawn). A star-shaped loop's radial starts are always ≥ 10 % off: the same draws as ever.
+        offset = None
+        for _ in range(20):
+            start_factor = rng.uniform(0.45, 0.70) if i % 2 == 0 else rng.uniform(1.35, 1.60)
+            if np.linalg.norm(curve - (hub + start_factor * (base[0] - hub)), axis=1).min() >= 0.07 * extent:
+                break
+        else:
+            tangent = base[min(1, n - 1)] - base[0]
+            normal = np.array([tangent[1], -tangent[0]]) / max(float(np.linalg.norm(tangent)), 1e-12)  # outward
+            offset = (0.09 if i % 2 else -0.09) * extent * normal
+        decay = np.exp(-t / (0.12 * period))
+        if offset is None:
+            on_path = hub + (1.0 + (start_factor - 1.0) * decay)[:, None] * (base - hub)
+        else:
+            on_path = base + decay[:, None] * offset
         wobble = _smooth_noise(rng, t, 0.0015, 1.5)    # slow lateral wander, metres
-        x = hub + radial[:, None] * (base - hub) + wobble + rng.normal(0.0, noise, (n, 2)) + _CENTRE
+        x = on_path + wobble + rng.normal(0.0, noise, (n, 2)) + _CENTRE
         if lifted:
             x = np.column_stack([x, dome_height(x) + rng.normal(0.0, noise, n)])
         xs.append(x)

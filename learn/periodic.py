@@ -166,8 +166,11 @@ class PeriodicField:
         # F(θ) = a0 + Re Σ_k (a_k − i b_k) e^{ikθ}: one complex dot product for one point; u(θ) the same
         self._Fw = coef[1:K + 1] - 1j * coef[K + 1:]
         self._Fwd = self._Fw * 1j * self._k
-        self._uw = sp[1:S + 1] - 1j * sp[S + 1:]
-        self._powers = max(K, S)
+        self._powers = np.arange(1, max(K, S) + 1)
+        self._M3 = np.zeros((3, max(K, S)), dtype=np.complex128)    # rows F − a0, F', u − s0 over e^{ikθ}
+        self._M3[0, :K], self._M3[1, :K] = self._Fw, self._Fwd
+        self._M3[2, :S] = sp[1:S + 1] - 1j * sp[S + 1:]
+        self._a0, self._s0 = float(coef[0]), float(sp[0])
         if c.dim > 2:
             self._C, self._U, self._c = A["C"], A["U"], A["c"]
             self._isig = 1.0 / (2.0 * c.sigma ** 2)
@@ -313,16 +316,11 @@ class PeriodicField:
         x0 -= float(self._p[0])
         x1 -= float(self._p[1])
         r2 = x0 * x0 + x1 * x1
-        F = float(self.arrays["coef"][0])
-        u = float(self.arrays["speed"][0])
-        F1 = 0.0
+        F, F1, u = self._a0, 0.0, self._s0
         if r2 > 0:
             r = math.sqrt(r2)
-            zk = np.cumprod(np.full(self._powers, complex(x0 / r, x1 / r)))   # e^{ikθ}
-            K, S = self._cfg.harmonics, self._cfg.speed_harmonics
-            F += float((zk[:K] @ self._Fw).real)
-            F1 = float((zk[:K] @ self._Fwd).real)
-            u += float((zk[:S] @ self._uw).real)
+            dF, F1, du = (self._M3 @ (complex(x0 / r, x1 / r) ** self._powers)).real.tolist()   # over e^{ikθ}
+            F, u = F + dF, u + du
         E = math.exp(-2.0 * F)
         g = r2 * E
         u0, u1 = x0 + F1 * x1, x1 - F1 * x0                   # x − F' J⊥x
@@ -517,7 +515,8 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
     z, t = _validated(z, t)
     d = z[0].shape[1]
     v = [np.gradient(zi, ti, axis=0) for zi, ti in zip(z, t)]
-    cfg = PeriodicConfig.from_dict({**asdict(config or PeriodicConfig()), "dim": d})
+    wanted = PeriodicConfig.from_dict({**asdict(config or PeriodicConfig()), "dim": d})
+    cfg = PeriodicConfig.from_dict({**asdict(wanted), "contraction": "off"})   # the switch comes last (6.)
     t0, c0_cpu = time.monotonic(), time.process_time()
 
     # 1. a point inside, the on-cycle samples, the loop
@@ -613,13 +612,16 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
     b0 = float(np.clip(np.median(est), 0.05, 50.0)) if off.sum() > 10 else 1.0
     cfg = PeriodicConfig.from_dict({**asdict(cfg), "b": b0})
 
-    # 6. ς = None: place ς just above the contraction index seen on the demos and the cycle, so eq. 22
-    # holds where the data lives and the switch acts only off it
-    if cfg.contraction != "off" and cfg.varsigma is None:
-        plain = PeriodicField(PeriodicConfig.from_dict({**asdict(cfg), "contraction": "off"}), arrays)
-        index = plain.contraction_index(np.concatenate([Z, plain.cycle(512)]))
-        cfg = PeriodicConfig.from_dict({**asdict(cfg), "varsigma": float(np.max(index) + 5.0 * cfg.temperature)})
+    # 6. the contraction switch, if asked for; ς = None: just above the contraction index seen on the
+    # demos and the cycle, so eq. 22 holds where the data lives and the switch acts only off it
     field = PeriodicField(cfg, arrays)
+    if wanted.contraction != "off":
+        varsigma = wanted.varsigma
+        if varsigma is None:
+            index = field.contraction_index(np.concatenate([Z, field.cycle(512)]))
+            varsigma = float(np.max(index) + 5.0 * cfg.temperature)
+        cfg = PeriodicConfig.from_dict({**asdict(cfg), "contraction": wanted.contraction, "varsigma": varsigma})
+        field = PeriodicField(cfg, arrays)
 
     pred = field.velocity(Z)
     x_on = phi_map.apply(y_on, jacobian=False)[0] - p

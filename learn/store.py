@@ -20,9 +20,11 @@ from learn.modelfile import MAX_FILE_BYTES, ModelFileError
 from learn.motion import LearnedMotion, TaskFrame
 
 FORMAT = "lfd-motion"
-SCHEMA = 2
-# schema 1 (learn v1): its periodic models are read unchanged; its point-to-point models (an MLP
-# field, refitted in seconds now) are refused with a one-line message saying how to refit
+SCHEMA = 3
+# schema 3 (learn v3): the periodic model is the closed-form one over Φ (learn.periodic); earlier
+# periodic models (an MLP proposal, coupling-layer warps) are refused with a one-line message saying
+# how to refit, as are schema 1's point-to-point models (an MLP field). Schema 2's point-to-point
+# models are the same model as schema 3's and are read unchanged.
 SCALE_RANGE = (1e-9, 1e9)     # normalisation scale in the demos' units (LASA ~40 mm, recordings ~0.1 m)
 
 
@@ -73,11 +75,14 @@ def _motion(meta: dict, arrays: dict[str, np.ndarray], name: str) -> LearnedMoti
     if meta.get("format") != FORMAT:
         raise ModelFileError(f"{name}: not a motion model (format {_short(meta.get('format'))})")
     kind = meta.get("kind")
-    if meta.get("schema") == 1 and kind == "discrete":
-        raise ModelFileError(f"{name}: a learn v1 point-to-point model (schema 1), which this version no longer "
-                             f"runs; refit it: learn fit {meta.get('source') or 'SOURCE'} -o {name}")
-    if meta.get("schema") not in (1, SCHEMA):
-        raise ModelFileError(f"{name}: model schema {_short(meta.get('schema'))}, this software reads {SCHEMA} (and 1)")
+    schema = meta.get("schema")
+    old = {(1, "discrete"): "learn v1 point-to-point", (1, "periodic"): "learn v1 periodic",
+           (2, "periodic"): "learn v2 periodic"}.get((schema, kind) if isinstance(schema, int) else None)
+    if old is not None:
+        raise ModelFileError(f"{name}: a {old} model (schema {schema}), which this version no longer runs; "
+                             f"refit it: learn fit {meta.get('source') or 'SOURCE'} -o {name}")
+    if schema not in (2, SCHEMA):
+        raise ModelFileError(f"{name}: model schema {_short(schema)}, this software reads {SCHEMA} (and 2)")
     cls = _field_class(kind) if isinstance(kind, str) else None
     if cls is None:
         raise ModelFileError(f"{name}: unknown model kind {_short(kind)} (expected discrete or periodic)")

@@ -85,9 +85,12 @@ class AngularMap:
         if not (0 < rho[0] < rho[1] <= rho[2] < rho[3]) or not (self.floor > 0):
             raise ValueError("unbending map: radii must satisfy 0 < ρ0 < ρ1 <= ρ2 < ρ3, floor > 0")
         ea, eb = _eta_coefficients(P, float(self.floor))
-        for name, v in (("O", O), ("rho", rho), ("P", P), ("_ea", ea), ("_eb", eb),
-                        ("_k", np.arange(1, len(ea) + 1, dtype=np.float64)),
-                        ("_w", (ea - 1j * eb)), ("_wd", (ea - 1j * eb) * 1j * np.arange(1, len(ea) + 1))):
+        k = np.arange(1, len(ea) + 1)
+        w = ea - 1j * eb                                  # η = Re Σ_k w_k e^{ikθ}, η' = Re Σ_k i k w_k e^{ikθ}
+        for name, v in (("O", O), ("rho", rho), ("P", P), ("_ea", ea), ("_eb", eb), ("_k", k.astype(np.float64)),
+                        ("_kint", k), ("_W2", np.stack([w, 1j * k * w])),
+                        ("_one", (float(O[0]), float(O[1]), *(float(r) for r in rho), math.log(rho[0]),
+                                  math.log(rho[2]), math.log(rho[1] / rho[0]), math.log(rho[3] / rho[2])))):
             object.__setattr__(self, name, v)
 
     def beta(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,31 +133,27 @@ class AngularMap:
 
     def apply_one(self, y0: float, y1: float) -> tuple[float, float, float, float, float, float]:
         """``apply`` for one point in plain floats: (x0, x1, J00, J01, J10, J11)."""
-        d0, d1 = y0 - float(self.O[0]), y1 - float(self.O[1])
+        o0, o1, r0, r1, r2, r3, lr0, lr2, l01, l23 = self._one
+        d0, d1 = y0 - o0, y1 - o1
         r = math.sqrt(d0 * d0 + d1 * d1)
-        r0, r1, r2, r3 = (float(v) for v in self.rho)
         if r <= r0 or r >= r3:
             return y0, y1, 1.0, 0.0, 0.0, 1.0
-        th = math.atan2(d1, d0)
-        zk = np.cumprod(np.full(len(self._k), complex(d0 / r, d1 / r)))      # e^{ikθ}, k = 1..2M
-        e = float((zk @ self._w).real) + self.shift          # Σ ea cos + eb sin + shift
-        de = float((zk @ self._wd).real)
+        u0, u1 = d0 / r, d1 / r
+        e, de = (self._W2 @ (complex(u0, u1) ** self._kint)).real.tolist()    # Σ over e^{ikθ}
+        e += self.shift
         lr = math.log(r)
-        l01, l23 = math.log(r1 / r0), math.log(r3 / r2)
-        x = min(max((lr - math.log(r0)) / l01, 0.0), 1.0)
-        w = min(max((lr - math.log(r2)) / l23, 0.0), 1.0)
+        x = min(max((lr - lr0) / l01, 0.0), 1.0)
+        w = min(max((lr - lr2) / l23, 0.0), 1.0)
         up, dup = x * x * x * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2 / (l01 * r)
         dn, ddn = w * w * w * (10 - 15 * w + 6 * w * w), 30 * w * w * (1 - w) ** 2 / (l23 * r)
         be, dbe = up * (1 - dn), dup * (1 - dn) - up * ddn
-        t2 = th + be * e
+        t2 = math.atan2(d1, d0) + be * e
         c2, s2 = math.cos(t2), math.sin(t2)
-        u0, u1 = d0 / r, d1 / r
         a0, a1 = c2 - r * dbe * e * s2, s2 + r * dbe * e * c2
         k = 1.0 + be * de
         b0, b1 = -k * s2, k * c2
         # J = a uᵀ + b vᵀ with v = (−u1, u0)
-        return (float(self.O[0]) + r * c2, float(self.O[1]) + r * s2,
-                a0 * u0 - b0 * u1, a0 * u1 + b0 * u0, a1 * u0 - b1 * u1, a1 * u1 + b1 * u0)
+        return (o0 + r * c2, o1 + r * s2, a0 * u0 - b0 * u1, a0 * u1 + b0 * u0, a1 * u0 - b1 * u1, a1 * u1 + b1 * u0)
 
     def invert(self, x: np.ndarray, iterations: int = 60) -> np.ndarray:
         """A⁻¹(x): r is kept; θ solves θ + β(r) η(θ) = θ' (safeguarded Newton: the left side is

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path
 
-from learn.cycles import CYCLES, cycle_size, dome_height, make_cycle_demos, reference_cycle
+from learn.cycles import BEYOND_UNBENDING, CYCLES, NOT_STAR_SHAPED, cycle_size, dome_height, make_cycle_demos, reference_cycle
 from learn.demos import Demos
 from learn.metrics import interior_point
 
@@ -47,18 +47,21 @@ def test_demos_start_off_cycle_converge_and_loop_two_to_three_times(name):
     ref = reference_cycle(name, 1500)
     size = cycle_size(name)
     inside = Path(ref).contains_points(np.array([x[0] for x in demos.x]))
-    if name != "horseshoe":          # radial start offsets about the shape's centre, outside a C's band
+    star = name not in NOT_STAR_SHAPED + BEYOND_UNBENDING
+    if star:                         # radial start offsets about the shape's centre (a C's band is narrow)
         assert list(inside) == [True, False, True, False]
     centre = interior_point(ref)     # inside the loop, whatever its shape
     for x, t in zip(demos.x, demos.t):
-        # starts off the cycle (a C's band is narrow: a radial offset can land nearer its other side)
-        assert _distance_to(ref, x[:1])[0] > (0.05 if name == "horseshoe" else 0.1) * size
+        # starts off the cycle (a non-star loop's starts are ≥ 7 % of its size off it, less the wander)
+        assert _distance_to(ref, x[:1])[0] > (0.1 if star else 0.05) * size
         dt = np.diff(t)
         assert (dt > 0).all() and abs(np.median(dt) - 0.01) < 1e-3    # 100 Hz, jittered
         assert dt.std() > 0
         ang = np.unwrap(np.arctan2(*(x - centre)[:, ::-1].T))
         revs = (ang[-1] - ang[0]) / (2 * np.pi)
-        assert 1.9 < revs < 3.1                                       # counter-clockwise, 2-3 loops
+        # counter-clockwise, 2-3 loops (the angle about a point inside a non-star loop is not its phase:
+        # near a start off the normal it lags by up to a tenth of a turn)
+        assert (1.9 if star else 1.75) < revs < 3.1
         late = x[np.abs(ang - ang[0]) > 2 * np.pi]                    # after the first revolution
         assert np.mean(_distance_to(ref, late)) < 0.02 * size        # on the cycle, up to noise
         assert np.std(np.diff(x, axis=0)[1:] - np.diff(x, axis=0)[:-1]) > 0   # not noise free

@@ -134,13 +134,21 @@ def test_learn_v1_point_to_point_files_are_refused_with_how_to_refit(model_file,
     assert "schema 1" in msg and f"learn fit lasa:Angle -o {old}" in msg
 
 
-def test_learn_v1_periodic_files_still_load(tmp_path):
-    m = fit(make_cycle_demos("ellipse", n_demos=2), settings=preset("fast", iterations=3), progress=False,
-            evaluate=False)
+def test_learn_v1_and_v2_periodic_files_are_refused_with_how_to_refit(tmp_path):
+    m = fit(make_cycle_demos("ellipse", n_demos=2), progress=False, evaluate=False)
     save_model(tmp_path / "new.lfd", m)
-    old = _rewrite(tmp_path / "new.lfd", tmp_path / "old.lfd", lambda meta: meta.update(schema=1))
-    x = np.array([[0.4, 0.1], [0.5, 0.0]])
-    np.testing.assert_array_equal(load_model(old).velocity(x), m.velocity(x))
+    for schema in (1, 2):
+        old = _rewrite(tmp_path / "new.lfd", tmp_path / "old.lfd", lambda meta: meta.update(schema=schema))
+        with pytest.raises(ModelFileError) as e:
+            load_model(old)
+        msg = _one_line(e)
+        assert f"schema {schema}" in msg and "periodic" in msg and f"learn fit synthetic:ellipse -o {old}" in msg
+
+
+def test_learn_v2_point_to_point_files_still_load(model_file, tmp_path):
+    old = _rewrite(model_file, tmp_path / "old.lfd", lambda m: m.update(schema=2))
+    x = np.array([[0.4, 0.1], [0.5, 0.0]]) * 100
+    np.testing.assert_array_equal(load_model(old).velocity(x), load_model(model_file).velocity(x))
 
 
 def _raw_model(header: dict, body: bytes = b"") -> bytes:
