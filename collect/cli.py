@@ -9,23 +9,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
+import threading
+from contextlib import nullcontext
 from pathlib import Path
 
 from collect.mcap_io import RecordingError
 from sim.errors import first_line
+from sim.process import SignalStop, stop_on_signals
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
-
-
-class _Stop(KeyboardInterrupt):
-    """SIGTERM, turned into the same path as Ctrl-C: finalise the file, then exit."""
-
-
-def _raise_stop(signum, frame) -> None:
-    raise _Stop()
 
 
 class UsageError(Exception):
@@ -115,11 +109,19 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"collect: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    # record and teleop take SIGINT/SIGTERM in one place, first, before zenoh or any thread starts:
+    # the stop event ends them at a safe point and the file is finalised
+    long_running = args.command in ("record", "teleop")
+    with stop_on_signals(f"collect {args.command}") if long_running else nullcontext(SignalStop()) as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         if args.command in ("record", "teleop"):
             _refuse_to_replace(args.out, args.overwrite)
-        return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
-                "export": _export}[args.command](args)
+            return {"record": _record, "teleop": _teleop}[args.command](args, stop)
+        return {"info": _info, "repair": _repair, "export": _export}[args.command](args)
     except (RecordingError, ValueError, OSError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
@@ -138,8 +140,12 @@ def _refuse_to_replace(out: Path, overwrite: bool) -> None:
         raise RecordingError(f"{out}: already exists ({kind}); choose another -o or pass --overwrite")
 
 
-def _record(args: argparse.Namespace) -> int:
+def _record(args: argparse.Namespace, stop: threading.Event) -> int:
+    import logging
+
     from sim.bus.transport import TransportError, options_from_args
+
+    logging.basicConfig(level=logging.INFO, format="collect: %(levelname)s: %(message)s")
 
     if args.from_zenoh is None and not args.task:
         raise ValueError("--task is required (or --from-zenoh KEYEXPR)")
@@ -147,60 +153,47 @@ def _record(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.demos < 1:
         raise ValueError(f"--demos must be at least 1, got {args.demos}")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
-        if args.from_zenoh is not None or args.task == "teleop":
-            from sim.process import return_large_blocks_to_the_os
+    if args.from_zenoh is not None or args.task == "teleop":
+        from sim.process import return_large_blocks_to_the_os
 
-            return_large_blocks_to_the_os()
-            try:
-                zenoh_options = options_from_args(args)
-                if args.from_zenoh is not None:
-                    from collect.live import record_from_zenoh
+        return_large_blocks_to_the_os()
+        try:
+            zenoh_options = options_from_args(args)
+            if args.from_zenoh is not None:
+                from collect.live import record_from_zenoh
 
-                    summary = record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options)
-                else:
-                    from collect.teleop import record_teleop
+                summary = record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options, stop=stop)
+            else:
+                from collect.teleop import record_teleop
 
-                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options)
-            except TransportError as e:
-                raise RecordingError(str(e)) from None
-        else:
-            from collect.record import record
-            summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
-                             pushes=args.pushes, progress=not args.quiet)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+                summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options,
+                                        stop=stop)
+        except TransportError as e:
+            raise RecordingError(str(e)) from None
+    else:
+        from collect.record import record
+        summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
+                         pushes=args.pushes, progress=not args.quiet, stop=stop)
     text = summary.describe() if hasattr(summary, "describe") else str(summary)
     print(text)
     return INTERRUPTED if getattr(summary, "interrupted", False) else 0
 
 
-def _teleop(args: argparse.Namespace) -> int:
+def _teleop(args: argparse.Namespace, stop: threading.Event) -> int:
     import logging
 
     from collect.teleop import teleop
     from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
     try:
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
-                         robot=args.robot, zenoh_options=options_from_args(args))
+                         robot=args.robot, zenoh_options=options_from_args(args), stop=stop)
     except TransportError as e:
         raise RecordingError(str(e)) from None
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
     print(summary.describe())
     return 0
-
-
-def _main_thread() -> bool:
-    import threading
-    return threading.current_thread() is threading.main_thread()
 
 
 def _info(args: argparse.Namespace) -> int:

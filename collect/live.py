@@ -225,6 +225,7 @@ def record_from_zenoh(keyexpr: str, out: str | Path, duration: float | None,
     with open_session(zenoh_options) as session:
         sub = session.declare_subscriber(keyexpr, inbox)
         info = _query_info(session, keys)
+        log.info("recording %s into %s (Ctrl-C or SIGTERM stops; the file is finalised)", keyexpr, out)
         try:
             while (duration is None or time.monotonic() - t0 < duration) and not stop.is_set():
                 try:
@@ -241,6 +242,7 @@ def record_from_zenoh(keyexpr: str, out: str | Path, duration: float | None,
         except KeyboardInterrupt:
             interrupted = True
         finally:
+            interrupted = interrupted or getattr(stop, "signal", None) is not None     # a SignalStop's
             sub.undeclare()
             if writer is None:     # nothing arrived: still a valid (empty) recording
                 writer = RecordingWriter(out, _run_metadata(info, "zenoh", keys.robot, None, {"keyexpr": keyexpr}),

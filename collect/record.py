@@ -40,11 +40,10 @@ excluded from export — and finalises a valid file.
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +62,7 @@ from sim.bus.messages import (
     joint_states_from_state,
     topic,
 )
+from sim.process import stop_on_signals
 from sim.world.control import TeachingController
 from sim.world.pushes import schedule as push_schedule
 from sim.world.scene import World
@@ -119,8 +119,11 @@ class RecordSummary:
 
 def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 100.0, gui: bool = False,
            pushes: str = "none", *, progress: bool = True, control_rate: float = CONTROL_RATE,
-           tf_rate: float = TF_RATE) -> RecordSummary:
-    """Record ``demos`` kinesthetic demonstrations of ``task`` into ``out`` (see module docstring)."""
+           tf_rate: float = TF_RATE, stop: threading.Event | None = None) -> RecordSummary:
+    """Record ``demos`` kinesthetic demonstrations of ``task`` into ``out`` (see module docstring).
+
+    ``stop`` ends the recording at a safe point between physics steps (the file stays valid); without
+    one, SIGINT/SIGTERM do (:func:`sim.process.stop_on_signals`)."""
     out = Path(out)
     if not out.parent.is_dir():
         raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
@@ -146,7 +149,7 @@ def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 
                "demos_requested": demos})
     wall0 = time.perf_counter()
     complete, aborted, interrupted, recorded_s = 0, 0, False, 0.0
-    with _stop_on_signals() as stop, World(gui=gui, dt=PHYSICS_DT, seed=seed) as world, \
+    with (nullcontext(stop) if stop is not None else stop_on_signals("collect record")) as stop, World(gui=gui, dt=PHYSICS_DT, seed=seed) as world, \
             RecordingWriter(out, run) as writer:
         session = _Session(world, TeachingController(world.panda, orientation=spec.orientation), writer, plan,
                            sample_every, control_every, tf_every, stop)
@@ -181,7 +184,7 @@ class _Session:
     """One recording in progress: the world, the teaching controller, the file, the push plan."""
 
     def __init__(self, world, controller, writer: RecordingWriter, plan,
-                 sample_every: int, control_every: int, tf_every: int, stop: "_StopRequest"):
+                 sample_every: int, control_every: int, tf_every: int, stop: threading.Event):
         self.world, self.panda, self.controller = world, world.panda, controller
         self.writer, self.plan = writer, plan
         self.sample_every, self.control_every, self.tf_every = sample_every, control_every, tf_every
@@ -204,7 +207,7 @@ class _Session:
         has_pushes = bool(self.plan.pushes)
         control_every, sample_every = self.control_every, self.sample_every
         for k in range(int(teacher.duration / PHYSICS_DT) + 1):
-            if self.stop:
+            if self.stop.is_set():      # checked between steps: never inside a record being written
                 raise KeyboardInterrupt
             control, sample = k % control_every == 0, k % sample_every == 0
             if control:      # controller and hand: held in between (see module docstring)
@@ -245,7 +248,7 @@ class _Session:
     def _settle(self, n: int) -> None:
         """Let the arm settle in teaching mode after being put at the start (no hand, not recorded)."""
         for k in range(n):
-            if self.stop:
+            if self.stop.is_set():      # checked between steps: never inside a record being written
                 raise KeyboardInterrupt
             if k % self.control_every == 0:
                 self.panda.apply_torques(self.controller.torques())
@@ -313,35 +316,3 @@ def _decorate(world, spec, paths) -> None:
     if spec.surface is not None:
         axes = np.column_stack([spec.plane_axes, np.cross(spec.plane_axes[:, 0], spec.plane_axes[:, 1])])
         world.add_surface(spec.origin - np.array([0.0, 0.0, 0.02]), axes, spec.surface, spec.surface_half_size)
-
-
-class _StopRequest:
-    """Set by SIGINT/SIGTERM; the recording loop checks it between physics steps.
-
-    Raising from the signal handler instead could interrupt the MCAP writer in the middle of a
-    record and corrupt the chunk it is building; checking a flag stops at a safe point.
-    """
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-
-    def __bool__(self) -> bool:
-        return self.signal is not None
-
-
-@contextmanager
-def _stop_on_signals():
-    stop = _StopRequest()
-    if threading.current_thread() is not threading.main_thread():   # handlers only exist in the main thread
-        yield stop
-        return
-
-    def handler(signum, frame) -> None:
-        stop.signal = signum
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)

@@ -330,6 +330,7 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             except KeyboardInterrupt:
                 interrupted = True
             finally:
+                interrupted = interrupted or getattr(stop, "signal", None) is not None   # a SignalStop's
                 stop.set()
                 if robot_thread is not None:
                     robot_thread.join(30)
@@ -451,9 +452,9 @@ def _keyboard_loop(term: Terminal, status: StatusLine, session, keys: Keys, reco
 
 def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
                   zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
-                  duration: float | None = None, task: str | None = None):
+                  duration: float | None = None, task: str | None = None, stop: threading.Event | None = None):
     """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
     ``demos`` episodes delimited by ``<robot>/episode`` events (or ``<robot>/episode/control``
     requests), sampling states at ``rate`` Hz: :func:`collect.teleop.teleop` without the keyboard."""
     return teleop(out, task=task, gui=gui, rate=rate, seed=seed, robot=robot, zenoh_options=zenoh_options,
-                  keyboard=False, demos=demos, duration=duration)
+                  keyboard=False, demos=demos, duration=duration, stop=stop)

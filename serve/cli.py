@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -77,24 +76,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
-
-
 def main(argv: list[str] | None = None) -> int:
+    from contextlib import nullcontext
+
+    from sim.process import SignalStop, stop_on_signals
+
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="serve: %(levelname)s: %(message)s", stream=sys.stderr)
-    try:
-        return _dispatch(args)
-    except (TransportError, ValueError, OSError) as e:
-        print(f"serve: error: {first_line(e)}", file=sys.stderr)
-        return 2
+    # the nodes take SIGINT/SIGTERM in one place, first, before zenoh or any thread starts; the bench
+    # keeps its own handling (it starts processes, which would inherit the blocked signals)
+    nodes = args.command in ("start", "router")
+    with stop_on_signals("serve") if nodes else nullcontext(SignalStop()) as stop:
+        logging.basicConfig(level=logging.INFO, format="serve: %(levelname)s: %(message)s", stream=sys.stderr)
+        try:
+            return _dispatch(args, stop)
+        except (TransportError, ValueError, OSError) as e:
+            print(f"serve: error: {first_line(e)}", file=sys.stderr)
+            return 2
 
 
-def _dispatch(args: argparse.Namespace) -> int:
+def _dispatch(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.command in ("start", "router"):
         from sim.process import return_large_blocks_to_the_os
 
@@ -121,7 +121,6 @@ def _dispatch(args: argparse.Namespace) -> int:
                                                    cmd_topic=args.cmd_topic, frame=args.frame, node=args.ros_node),
                                  args.robot)
         opts = options_from_args(args)
-        stop = _stop_on_signals()
         views = []
         if args.foxglove is not None:
             from serve.foxglove import policy_face
@@ -138,7 +137,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "router":
         from serve.router import run_router
 
-        run_router(options_from_args(args), _stop_on_signals())
+        run_router(options_from_args(args), stop)
         return 0
     if args.command == "info":
         from serve.policy import query_info

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -94,7 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sim.process import stop_on_signals
+
     args = build_parser().parse_args(argv)
+    with stop_on_signals("sim") as stop:       # first: before zenoh or any thread starts
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     logging.basicConfig(level=logging.INFO, format="sim: %(levelname)s: %(message)s", stream=sys.stderr)
     from sim.faces import FaceDied
     from sim.node import NodeSettings, run_node
@@ -137,9 +143,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.foxglove is not None:
         from sim.faces.foxglove import robot_face, task_overlay
         faces.append(robot_face(args.foxglove, task_overlay(args.task), limits))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     opts = options_from_args(args)
     try:
         stats = run_node(settings, lambda: open_session(opts, stop), stop, faces)

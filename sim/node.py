@@ -504,6 +504,8 @@ def run_node(settings: NodeSettings, session_factory: Any, stop: threading.Event
         try:
             for make in faces:
                 opened.append(make(session, node, stop))
+            log.info("robot %s up (%s): Ctrl-C or SIGTERM stops it", settings.robot,
+                     "lockstep" if settings.lockstep else f"{1 / settings.dt:g} Hz real time")
             stats = node.run(stop, faces=opened)
         finally:
             for f in reversed(opened):

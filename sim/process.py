@@ -1,7 +1,28 @@
-"""What every long-running node does to its own process at start.
+"""What every long-running node does to its own process: how it stops, and how it gives memory back.
 
-:func:`return_large_blocks_to_the_os` fixes glibc's mmap threshold at its default (128 KiB). glibc
-otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
+**Stopping** (:func:`stop_on_signals`). A node stops within 2 s of SIGINT or SIGTERM, however the signal
+lands (DESIGN §6). Python's own handling cannot promise that: the C handler runs in whichever thread
+the kernel picks, and a signal that lands in a short timed lock wait (``queue.SimpleQueue.get(timeout=…)``,
+``Lock.acquire(timeout=…)``: the robot's tick waits like this every millisecond) can turn it, on CPython
+≤ 3.12, into a wait without a timeout (the wait is restarted with a recomputed, already negative timeout,
+which means "forever"). So no thread of ours ever receives them:
+
+- SIGINT and SIGTERM are **blocked** in the main thread first thing in ``main`` — before zenoh, the
+  Foxglove server, PyBullet or any thread of ours starts; every thread inherits its creator's mask, so
+  none of them can be interrupted by these two signals either;
+- one thread takes them with ``sigtimedwait`` (a system call with its own timeout, no lock) and sets
+  the stop event the node's loops watch. Threads started before ``main`` (OpenBLAS starts its pool when
+  numpy is imported) do not block them and may still receive one: Python then runs the handler this
+  module installs in the main thread, at its next bytecode, which sets the same event; none of those
+  threads waits on a CPython lock, so none can hang;
+- a second signal exits at once (status 128 + signal; files may be incomplete), and a process still
+  alive ``force_after`` s after the first one says so and exits (status 1): the last-resort bound.
+
+Child processes inherit the blocked mask: a node that starts one must unblock the two signals in it
+(none does today).
+
+**Memory** (:func:`return_large_blocks_to_the_os`) fixes glibc's mmap threshold at its default (128 KiB).
+glibc otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
 temporaries — a model check's sample batches, a multi-megabyte payload — come from the heap and stay
 in the process's RSS after they are freed. With the threshold fixed they are mapped and unmapped, so
 a node's memory returns to its working set after a burst. The hot paths allocate only small blocks.
@@ -12,10 +33,99 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import os
+import signal
+import threading
+import time
+from contextlib import contextmanager
+from typing import Iterator
 
 log = logging.getLogger("sim.process")
 _M_MMAP_THRESHOLD = -3          # mallopt parameter number (malloc.h)
 MMAP_THRESHOLD = 128 * 1024
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+FORCE_AFTER = 10.0              # s after the first signal: a process still alive then exits anyway
+_POLL = 0.2                     # s: the signal thread's wait (how long it may outlive the context)
+
+
+class SignalStop(threading.Event):
+    """The stop event of a process: set by the first SIGINT/SIGTERM; ``signal`` says which (None: not
+    stopped by a signal)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signal: int | None = None
+
+
+class _SignalTaker:
+    """What happens when a stop signal arrives (from the signal thread or Python's handler)."""
+
+    def __init__(self, stop: SignalStop, name: str, force_after: float):
+        self.stop, self.name, self.force_after = stop, name, force_after
+        self.closed = threading.Event()           # the context ended: the process is on its way out
+        self._lock = threading.Lock()
+        self._count = 0
+
+    def take(self, signum: int) -> None:
+        with self._lock:
+            self._count += 1
+            first = self._count == 1
+        sig = signal.Signals(signum).name
+        if not first:                              # a person pressing Ctrl-C again means "now"
+            _say(f"{self.name}: second {sig}: exiting now (files may be incomplete)")
+            os._exit(128 + signum)
+        self.stop.signal = signum
+        self.stop.set()
+        log.info("%s: stopping (again to exit at once)", sig)
+        threading.Thread(target=self._bound, args=(sig,), name="stop-bound", daemon=True).start()
+
+    def _bound(self, sig: str) -> None:
+        """The last-resort bound: a process still alive ``force_after`` s after the signal exits."""
+        time.sleep(self.force_after)
+        _say(f"{self.name}: still running {self.force_after:g} s after {sig}: exiting now "
+             f"(files may be incomplete)")
+        os._exit(1)
+
+    def wait_loop(self) -> None:
+        """The signal thread: take SIGINT/SIGTERM as they come, until the context ends."""
+        while not self.closed.is_set():
+            try:
+                info = signal.sigtimedwait(STOP_SIGNALS, _POLL)
+            except InterruptedError:               # another signal's handler ran meanwhile
+                continue
+            if info is not None and not self.closed.is_set():
+                self.take(info.si_signo)
+
+
+def _say(line: str) -> None:
+    try:
+        os.write(2, (line + "\n").encode())       # no logging locks: this may run anywhere, any time
+    except OSError:
+        pass
+
+
+@contextmanager
+def stop_on_signals(name: str, force_after: float = FORCE_AFTER) -> Iterator[SignalStop]:
+    """The process's stop event, set by SIGINT/SIGTERM (see the module doc). Enter it first thing in
+    ``main``, in the main thread, before any thread starts. Outside the main thread (a test calling a
+    CLI's function) it yields an event no signal sets and changes nothing."""
+    stop = SignalStop()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    taker = _SignalTaker(stop, name, force_after)
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    old_handlers = {s: signal.signal(s, lambda signum, frame: taker.take(signum)) for s in STOP_SIGNALS}
+    threading.Thread(target=taker.wait_loop, name="signals", daemon=True).start()
+    try:
+        yield stop
+    finally:
+        taker.closed.set()
+        while signal.sigtimedwait(STOP_SIGNALS, 0) is not None:   # one that came as we ended: taken
+            pass
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
 
 def return_large_blocks_to_the_os() -> bool:
