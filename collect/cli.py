@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--robot", default="panda", help="key prefix (default panda)")
+    t.add_argument("--log-file", type=Path, default=None, metavar="FILE",
+                   help="write the log lines to FILE instead of above the status line")
     from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
     add_zenoh_arguments(t)
@@ -189,7 +191,8 @@ def _teleop(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
-                         robot=args.robot, zenoh_options=options_from_args(args), stop=stop)
+                         robot=args.robot, zenoh_options=options_from_args(args), stop=stop,
+                         log_file=args.log_file)
     except TransportError as e:
         raise RecordingError(str(e)) from None
     print(summary.describe())

@@ -178,21 +178,34 @@ class Terminal:
 
 
 class StatusLine:
-    """One line redrawn in place; log records are printed above it (a logging handler)."""
+    """One line redrawn in place at the bottom of the terminal; log records are printed above it (a
+    logging handler). The line is cut to the terminal's width (read at each draw: a resized window is
+    followed): a line that wrapped would leave a copy of its first rows on the screen at every redraw."""
 
     def __init__(self, out: TextIO):
         self.out, self.text = out, ""
         self.lock = threading.Lock()
 
+    def width(self) -> int:
+        try:
+            return max(20, os.get_terminal_size(self.out.fileno()).columns)
+        except (OSError, ValueError, AttributeError):     # not a terminal (a test's pipe): as wide as it is
+            return 1 << 16
+
+    def _fit(self, text: str) -> str:
+        room = self.width() - 1                         # the last column would wrap on some terminals
+        return text if len(text) <= room else text[:room - 1] + "…"
+
     def draw(self, text: str) -> None:
         with self.lock:
             self.text = text
-            self.out.write("\r\x1b[K" + text)
+            self.out.write("\r\x1b[K" + self._fit(text))
             self.out.flush()
 
     def say(self, line: str) -> None:
+        """``line`` above the status line (it may wrap: it scrolls away), then the status line again."""
         with self.lock:
-            self.out.write("\r\x1b[K" + line + "\n" + self.text)
+            self.out.write("\r\x1b[K" + line.replace("\r", " ") + "\n" + self._fit(self.text))
             self.out.flush()
 
 
@@ -264,9 +277,11 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
            rate: float = 100.0, seed: int = 0, robot: str = DEFAULT_ROBOT,
            zenoh_options: ZenohOptions | None = None, keyboard: bool = True, demos: int | None = None,
            duration: float | None = None, stop: threading.Event | None = None,
-           stdin: int | None = None, stdout: TextIO | None = None) -> TeleopSummary:
+           stdin: int | None = None, stdout: TextIO | None = None,
+           log_file: str | Path | None = None) -> TeleopSummary:
     """Record a teleoperated robot into ``out`` until quit (keyboard), ``demos`` complete episodes,
-    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``."""
+    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``. With the
+    keyboard, the process's log lines are printed above the status line, or go to ``log_file``."""
     out = Path(out)
     if not out.parent.is_dir():
         raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
@@ -277,8 +292,12 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
     terminal = Terminal(sys.stdin.fileno() if stdin is None else stdin) if keyboard else None
     status = StatusLine(stdout or sys.stdout) if keyboard else None
     handler = None
-    if status is not None:          # log lines go above the status line, not through it
+    if log_file is not None:        # the terminal shows the status line only
+        handler = logging.FileHandler(log_file)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    elif status is not None:        # log lines go above the status line, not through it
         handler = _StatusLog(status)
+    if handler is not None:
         root = logging.getLogger()
         saved_handlers = root.handlers[:]
         root.handlers = [handler]
@@ -349,6 +368,7 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             status.out.flush()
         if handler is not None:
             logging.getLogger().handlers = saved_handlers
+            handler.close()
     return summary
 
 

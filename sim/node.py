@@ -384,9 +384,9 @@ class RobotNode:
                 if hold and not holding:
                     self.controller.reset()          # desired pose := measured pose
                     self.stats["holds"] += 1
-                    if latest is not None:       # normal when a teleoperator lets go; a warning for a policy
-                        log.log(logging.INFO if self.teach_when_idle or latest.cmd.source in TELEOP_SOURCES
-                                else logging.WARNING, "command older than %.0f ms: %s", 1e3 * s.deadline,
+                    if latest is not None:
+                        log.log(_hold_notice_level(latest.cmd, self.teach_when_idle),
+                                "command older than %.0f ms: %s", 1e3 * s.deadline,
                                 "teaching mode" if self.teach_when_idle else "holding still")
                 elif holding and not hold:           # moving again: from where the arm is now, not from
                     # where it began to hold (no catch-up jump); after teaching, in the posture it was left in
@@ -491,6 +491,15 @@ class RobotNode:
             if ok or time.perf_counter() >= t_end:
                 return latest, ok
             pub.put(payload)                 # the state (or its answer) may have been dropped
+
+
+def _hold_notice_level(last: VelocityCommand, teaching: bool) -> int:
+    """How loudly to say that the arm holds because commands stopped: a warning when a policy stops, news
+    when a teleoperator's stream stops mid-motion, and nothing worth a line (debug) when its last command
+    was a stop — a key released, a stop button — so a person's terminal gets no line per release."""
+    if not (teaching or last.source in TELEOP_SOURCES):
+        return logging.WARNING
+    return logging.DEBUG if not any(last.linear) and not any(last.angular) else logging.INFO
 
 
 def run_node(settings: NodeSettings, session_factory: Any, stop: threading.Event,

@@ -37,10 +37,10 @@ def _need(tool: str, package: str) -> str:
 
 
 class Tmux:
-    def __init__(self, command: str):
+    def __init__(self, command: str, width: int = 250, height: int = 30):
         self.name = f"teleop-{uuid.uuid4().hex[:8]}"
         self._control: subprocess.Popen | None = None
-        subprocess.run(["tmux", "new-session", "-d", "-s", self.name, "-x", "250", "-y", "30",
+        subprocess.run(["tmux", "new-session", "-d", "-s", self.name, "-x", str(width), "-y", str(height),
                         f"{command}; echo EXIT=$?; sleep 600"], check=True)
 
     def keys(self, *keys: str) -> None:
@@ -232,3 +232,40 @@ def test_the_keyboard_drives_and_records_a_robot_running_in_another_process(tmp_
 
     stats = json.loads(err.strip().splitlines()[-1])          # the other process obeyed the keyboard
     assert stats["sources"].get("keyboard", 0) > 50, stats["sources"]
+
+
+def test_ten_key_presses_leave_one_status_line_and_the_log_above_it_or_in_its_file(tmp_path):
+    """An 80-column terminal, ten presses and releases: one status line at the bottom (never wrapped, so
+    never copied up the screen at each redraw), no line per release; log lines above it — or, with
+    ``--log-file``, in the file only."""
+    _need("tmux", "tmux")
+    screens = {}
+    for mode in ("terminal", "file"):
+        out, log_file = tmp_path / f"{mode}.mcap", tmp_path / "teleop.log"
+        extra = f" --log-file {log_file}" if mode == "file" else ""
+        tm = Tmux(f"{sys.executable} -m collect.cli teleop -o {out} --task reach --robot kb{uuid.uuid4().hex[:6]} "
+                  f"--listen tcp/127.0.0.1:{free_port()} --connect tcp/127.0.0.1:{free_port()}{extra}",
+                  width=80, height=24)
+        try:
+            tm.wait_for(r"\[idle\] done 0 discarded 0 \| ee [+-]\d", 90)
+            for key in "wsadrfwsad":
+                tm.keys(key)
+                time.sleep(1.0)                   # past the first press's hold (0.7 s): released, stopped
+            tm.keys("x")                          # discard with no episode: a warning in the log
+            time.sleep(1.0)
+            screens[mode] = tm.screen()
+            tm.keys("Escape")
+            tm.wait_for(r"EXIT=0", 60)
+        finally:
+            tm.kill()
+    for mode, screen in screens.items():
+        rows = screen.rstrip("\n").split("\n")
+        status_rows = [r for r in rows if r.startswith("[idle]")]
+        assert len(status_rows) == 1 and len(status_rows[0]) < 80, screen
+        # at most one notice per release: none for a key released (its stop is the last command), one for
+        # a command stream that stalled mid-press (a loaded machine), never a line per redraw
+        assert screen.count("holding still") <= 10, screen
+        assert not any(r.startswith(("f |", "ff |", " | msgs", "| msgs")) for r in rows), screen   # no wrapped tails
+    assert "discard without an episode" in screens["terminal"], screens["terminal"]
+    assert "discard without an episode" not in screens["file"], screens["file"]
+    assert "discard without an episode" in log_file.read_text()
