@@ -97,7 +97,7 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
     tf = [c.decode(r) for r in before if r.topic == "/tf"][-1]
     assert len(tf.transforms) == 13 and tf.transforms[-1].child_frame_id == "panda_grasptarget"
     metrics = [c.decode(r) for r in before if r.topic == "/panda/metrics"][-1]
-    assert metrics["distance"] > 0 and metrics["lyapunov"] is None          # no policy: no V(x)
+    assert metrics["distance"] > 0 and "lyapunov" not in metrics           # no policy: no V(x)
     # ≥ 30 Hz: states over the quiet second and a half
     st = _positions(c, before)
     rate = (len(st) - 1) / (st[-1, 0] - st[0, 0])
@@ -217,7 +217,7 @@ def test_serve_start_foxglove_shows_the_served_models_target_and_its_lyapunov_fu
         got, t_end = [], time.monotonic() + 60
         while time.monotonic() < t_end:         # until 3 s of served states were seen (the policy loads torch)
             got += await c.receive(0.5)
-            if sum(1 for r in got if r.topic == f"/{robot}/metrics" and c.decode(r)["lyapunov"] is not None) > 90:
+            if sum(1 for r in got if r.topic == f"/{robot}/metrics" and c.decode(r).get("lyapunov") is not None) > 90:
                 break
         await c.close()
         return c, got
@@ -229,7 +229,7 @@ def test_serve_start_foxglove_shows_the_served_models_target_and_its_lyapunov_fu
             p.terminate()
             p.wait(20)
     metrics = [c.decode(r) for r in got if r.topic == f"/{robot}/metrics"]
-    V = [m["lyapunov"] for m in metrics if m["lyapunov"] is not None]
+    V = [m["lyapunov"] for m in metrics if "lyapunov" in m]
     d = [m["distance"] for m in metrics]
     assert len(V) > 90 and V[-1] < V[0] and d[-1] < d[0]          # served: V(x) and distance fall
     info = [c.decode(r) for r in got if r.topic == f"/{robot}/policy/info"]

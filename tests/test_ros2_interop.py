@@ -233,7 +233,13 @@ def test_an_independent_ros2_peer_is_driven_by_the_policy(sdk, router, reach_mod
             from serve.policy import query_info
             info = query_info(s, "arm")
         after = cmds[n0:]
-        assert after and all(c.twist.linear.x == c.twist.linear.y == c.twist.linear.z == 0.0 for c in after[5:])
+        # a loaded machine may still deliver late answers to the valid poses (stamped sec 100) after the burst
+        # began; none answers a hostile pose (stamped sec 5), and once the watchdog trips only zeros follow
+        moves = [(c.twist.linear.x, c.twist.linear.y, c.twist.linear.z) != (0.0, 0.0, 0.0) for c in after]
+        assert after and not all(moves), "no zero twist after the hostile poses"
+        assert all(c.header.stamp.sec == 100 and c.header.stamp.nanosec < 200 * 5_000_000
+                   for c, m in zip(after, moves) if m), "a hostile pose was answered"
+        assert not any(moves[moves.index(False):]), "motion after the watchdog's zeros"
         assert info["face"]["kind"] == "ros2" and info["face"]["states"] == "/arm/ee_pose"
         assert info["dropped"]["malformed"] >= 25 and info["dropped"]["attachment"] == 25
         assert info["dropped"]["nonfinite"] >= 25 and info["dropped"]["foreign"] == 25

@@ -26,7 +26,7 @@ from test_schemas_foxglove import validate_recording
 TARGET = np.array([0.5, 0.0, 0.25])       # the reach task's target (world)
 AXIS_KEYS = {0: ("w", "s"), 1: ("a", "d"), 2: ("r", "f")}
 STATUS = re.compile(r"\[(?P<rec>[^\]]*)\] done (?P<done>\d+) discarded (?P<disc>\d+) \| ee (?P<x>\S+) (?P<y>\S+) "
-                    r"(?P<z>\S+) m \| cmd (?P<cmd>\S+) (?P<speed>[\d.]+) m/s")
+                    r"(?P<z>\S+) m \| cmd (?P<cmd>\S+) (?P<speed>[\d.]+) m/s \| speed (?P<speed_now>[\d.]+) m/s")
 
 
 def _need(tool: str, package: str) -> str:
@@ -95,11 +95,27 @@ def _position(m: re.Match) -> np.ndarray:
     return np.array([float(m["x"]), float(m["y"]), float(m["z"])])
 
 
+def _settled(tm: Tmux, timeout: float = 15.0) -> re.Match:
+    """The status line once the arm has stopped: its speed near zero and its position unchanged over 0.3 s
+    (on a loaded machine a released key's last repeats, and the line itself, may come late)."""
+    t_end = time.monotonic() + timeout
+    before = None
+    while time.monotonic() < t_end:
+        time.sleep(0.3)
+        m = tm.status()
+        if m is not None and float(m["speed_now"]) < 0.003:
+            if before is not None and np.linalg.norm(_position(m) - _position(before)) < 0.001:
+                return m
+            before = m
+        else:
+            before = None
+    raise AssertionError(f"the arm did not settle; the screen:\n{tm.screen()}")
+
+
 def _drive_to(tm: Tmux, goal: np.ndarray, screens: list[str], tol: float = 0.012) -> None:
     """Steer by looking at the status line: hold the key of the axis furthest off, then look again."""
     for _ in range(25):
-        time.sleep(0.45)                                  # the arm has stopped; the line is fresh
-        m = tm.status()
+        m = _settled(tm)                                  # the arm has stopped; the line is fresh
         err = goal - _position(m)
         axis = int(np.argmax(np.abs(err)))
         if abs(err[axis]) < tol:
@@ -133,8 +149,7 @@ def test_a_person_records_three_episodes_with_the_keyboard_discards_one_and_lear
         tm.wait_for(r"\[REC ep 1", 5)
         tm.hold("a", 0.8)
         screens.append(tm.screen())
-        time.sleep(0.5)
-        away = _position(tm.status())
+        away = _position(_settled(tm))
         tm.keys("Enter")
         tm.wait_for(r"done 2 discarded 0", 5)
         tm.keys("x")

@@ -8,13 +8,15 @@ not a backlog), so memory stays bounded whatever arrives.
 
 :class:`DropLog` counts every input a node refuses, by reason, and logs it without flooding: the
 first drop of each reason at once, then at most one line per ``interval`` seconds per reason, carrying
-the number suppressed since. Decoding itself is :mod:`sim.bus.messages` (nothing but ``MessageError``).
+the number suppressed since; :func:`throttle_library_log` does the same to a library's own log (a WebSocket
+server's line per bad client message). Decoding itself is :mod:`sim.bus.messages` (nothing but ``MessageError``).
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from typing import Any, Callable, Iterator
@@ -58,6 +60,58 @@ class DropLog:
     def total(self) -> int:
         with self._lock:
             return sum(self._counts.values())
+
+
+class ThrottledLibraryLog(logging.Handler):
+    """A library's log (a logger hierarchy we do not write ourselves) passed on to the root logger with
+    the throttling of :class:`DropLog`: per kind of line — the message with its numbers blanked, so
+    5000 "unknown channel: N" lines are one kind — the first at once, then at most one per ``interval``
+    seconds carrying the number suppressed since. At most ``MAX_KINDS`` kinds are remembered (an
+    outsider could make up more): the rest share one. ``explain`` maps a substring of a message to a
+    sentence appended to it (what the library does not say). Install with :func:`throttle_library_log`."""
+
+    MAX_KINDS = 256
+
+    def __init__(self, interval: float = 1.0, explain: dict[str, str] | None = None):
+        super().__init__(logging.DEBUG)
+        self.interval, self.explain = interval, dict(explain or {})
+        self._lock = threading.Lock()
+        self._last: dict[tuple, float] = {}
+        self._suppressed: dict[tuple, int] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        kind = (record.name, record.levelno, _NUMBERS.sub("#", text[:200]))
+        now = time.monotonic()
+        with self._lock:
+            if kind not in self._last and len(self._last) >= self.MAX_KINDS:
+                kind = (record.name, record.levelno, "<other>")
+            if now - self._last.get(kind, -1e18) < self.interval:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return
+            self._last[kind] = now
+            extra = self._suppressed.pop(kind, 0)
+        for needle, sentence in self.explain.items():
+            if needle in text:
+                text = f"{text} ({sentence})"
+        if extra:
+            text = f"{text} (+{extra} more like it since the last report)"
+        record.msg, record.args = text, ()
+        logging.getLogger().handle(record)
+
+
+_NUMBERS = re.compile(r"\d+")
+
+
+def throttle_library_log(name: str, interval: float = 1.0, explain: dict[str, str] | None = None) -> None:
+    """Route every record of logger ``name`` and its children through one :class:`ThrottledLibraryLog`
+    (its records stop propagating to the root directly: the handler passes on what it keeps).
+    Idempotent: a second call keeps the first handler."""
+    lib = logging.getLogger(name)
+    if any(isinstance(h, ThrottledLibraryLog) for h in lib.handlers):
+        return
+    lib.addHandler(ThrottledLibraryLog(interval, explain))
+    lib.propagate = False
 
 
 class Inbox:

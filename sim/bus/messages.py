@@ -718,24 +718,28 @@ INPUT_MESSAGES: dict[str, type[Message]] = {m.SCHEMA_NAME: m for m in (Twist, Ep
 LIVE_SCHEMAS: dict[str, dict] = {
     "lfd.LiveMetrics": {
         "title": "lfd.LiveMetrics",
+        # one type per field: the viewers' JSON-schema parsers (Foxglove's, Lichtblick's) drop a channel
+        # whose field has a union such as ["number", "null"]; a number not known is left out instead
         "description": "Plottable numbers of the live view: speed, push force, distance to the target or "
-                       "cycle (m), V(x) of the served model (null without one), episode being recorded.",
+                       "cycle (m; absent without either), V(x) of the served model (absent without one), "
+                       "episode being recorded.",
         "type": "object",
         "properties": {
             "timestamp": _time_schema(),
             "speed": {"type": "number"},
             "commanded_speed": {"type": "number"},
             "push_force": {"type": "number"},
-            "distance": {"type": ["number", "null"]},
-            "lyapunov": {"type": ["number", "null"]},
+            "distance": {"type": "number"},
+            "lyapunov": {"type": "number"},
             "recording": {"type": "boolean"},
         },
-        "required": ["timestamp", "speed", "push_force", "distance", "lyapunov"],
+        "required": ["timestamp", "speed", "push_force"],
     },
     "lfd.PolicyInfo": {
         "title": "lfd.PolicyInfo",
         "description": "The policy node's answer on <robot>/policy/info (serve info): model, limits, live statistics.",
         "type": "object",
+        "properties": {},            # open: every viewer parser needs the key (Foxglove 1.x iterates it)
     },
     "lfd.FaceStats": {
         "title": "lfd.FaceStats",
@@ -745,7 +749,7 @@ LIVE_SCHEMAS: dict[str, dict] = {
         "properties": {
             "timestamp": _time_schema(),
             "received": {"type": "integer", "minimum": 0},
-            "dropped": {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
+            "dropped": {"type": "object", "properties": {}, "additionalProperties": {"type": "integer", "minimum": 0}},
             "commands": {"type": "integer", "minimum": 0},
             "clients": {"type": "integer", "minimum": 0},
         },

@@ -58,7 +58,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.bus.boundary import DropLog, Inbox
+from sim.bus.boundary import DropLog, Inbox, throttle_library_log
 from sim.bus.limits import VelocityLimiter, VelocityLimits
 from sim.bus.messages import (
     LOG_TOPIC,
@@ -91,6 +91,10 @@ MAX_CLIENT_CHANNELS = 64                    # advertised client channels remembe
 DEFAULT_PUSH = (0.0, 30.0, 0.0)             # N: what an empty push request applies
 LINK_RADIUS = 0.045                         # m: the capsules the arm is drawn with
 PATH_SECONDS = 20.0                         # s of end-effector path shown
+SUBPROTOCOL = "foxglove.sdk.v1"             # the only one foxglove-sdk's server speaks (no setting for others)
+HANDSHAKE_NOTE = (f"this view speaks the WebSocket subprotocol {SUBPROTOCOL} only: a client that offers only "
+                  "the older foxglove.websocket.v1 (Foxglove Studio and Lichtblick releases before they added "
+                  f"{SUBPROTOCOL}) is refused with HTTP 400; a recent Foxglove or Lichtblick connects")
 
 
 class FaceError(ValueError):
@@ -286,6 +290,9 @@ class LiveView:
             def on_message_data(self, client, client_channel_id: int, data: bytes) -> None:
                 view._inbox((client.id, client_channel_id, data))      # size cap first, then a bounded queue
 
+        # the SDK logs a line per bad client request (5000 unknown channel ids in one subscribe: 5000 lines):
+        # throttled like our own drops, and its bare "handshake failed" says what is refused
+        throttle_library_log("foxglove", explain={"handshake failed": HANDSHAKE_NOTE})
         try:
             self.server = foxglove.start_server(
                 name=settings.name, host=settings.host, port=settings.port,
@@ -411,8 +418,12 @@ class LiveView:
                 lyap = v if math.isfinite(v) else None
             metrics = {"timestamp": ts, "speed": float(np.linalg.norm(state.ee_linear_velocity)),
                        "commanded_speed": self._commanded, "push_force": float(np.linalg.norm(push)),
-                       "distance": ov.distance(x), "lyapunov": lyap,
                        "recording": bool(ov.recording()) if ov.recording is not None else False}
+            distance = ov.distance(x)
+            if distance is not None:            # unknown numbers are left out (one type per field)
+                metrics["distance"] = distance
+            if lyap is not None:
+                metrics["lyapunov"] = lyap
             self.ch_metrics.log(json.dumps(metrics).encode(), log_time=wall_ns)
 
     def _scene(self, ts, poses, x: np.ndarray, push: np.ndarray, path: deque, static: bool):
