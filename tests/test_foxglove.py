@@ -67,7 +67,8 @@ def _positions(client: FoxgloveClient, got) -> np.ndarray:
 def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_twists():
     async def session(port, proc):
         c = await _connect(port, proc)
-        assert c.server_info["capabilities"] == ["clientPublish"] and "json" in c.server_info["supportedEncodings"]
+        assert set(c.server_info["capabilities"]) == {"clientPublish", "assets"}      # assets: the link meshes
+        assert "json" in c.server_info["supportedEncodings"]
         await c.wait_for_channels(TOPICS)
         await c.subscribe()
         before = await c.receive(1.5)
@@ -88,8 +89,9 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
     assert TOPICS - {"/panda/policy/info", "/log"} <= seen, f"no messages on {TOPICS - seen}"
 
     scene = [c.decode(r) for r in before if r.topic == "/panda/scene"]
-    arm = [e for s in scene for e in s.entities if e.id == "arm"]
-    assert arm and len(arm[-1].cylinders) >= 8 and arm[-1].frame_id == "world"     # the links, drawn
+    links = {e.id: e for s in scene for e in s.entities if e.id.startswith("link/")}
+    assert len(links) == 11 and all(e.frame_locked and e.frame_id == e.id[5:] and e.models[0].url.endswith(".glb")
+                                    for e in links.values())                     # the Panda's meshes, on /tf
     static = {e.id for s in scene for e in s.entities}
     assert {"table", "target", "ee_path", "push"} <= static
     target = [e for s in scene for e in s.entities if e.id == "target"][-1]

@@ -77,6 +77,19 @@ class Tmux:
             t_next += 1.0 / rate
             time.sleep(max(0.0, t_next - time.monotonic()))
 
+    def hold_until(self, key: str, there, timeout: float = 15.0, rate: float = 30.0) -> None:
+        """Hold ``key`` (auto-repeat at ``rate`` Hz) until the status line's position satisfies ``there`` — as a
+        person holds a key until the arm is where they want it, however slowly a loaded machine moves it."""
+        t_end, k = time.monotonic() + timeout, 0
+        while time.monotonic() < t_end:
+            self.hold(key, 1.0 / rate, rate)
+            k += 1
+            if k % 6 == 0:
+                m = self.status()
+                if m is not None and there(_position(m)):
+                    return
+        raise AssertionError(f"holding {key} for {timeout:.0f} s did not get the arm there; the screen:\n{self.screen()}")
+
     def finish(self, done: str, timeout: float = 60.0) -> str:
         """Stop the episode (Enter), see ``done`` on the status line, quit (Esc); the final screen."""
         self.keys("Enter")
@@ -147,7 +160,7 @@ def test_a_person_records_three_episodes_with_the_keyboard_discards_one_and_lear
         # episode 1: away along +y, then thrown away
         tm.keys("Enter")
         tm.wait_for(r"\[REC ep 1", 5)
-        tm.hold("a", 0.8)
+        tm.hold_until("a", lambda p: p[1] > TARGET[1] + 0.12)      # +y, 12 cm (and what the ramp-down adds)
         screens.append(tm.screen())
         away = _position(_settled(tm))
         tm.keys("Enter")
@@ -230,8 +243,9 @@ def test_the_keyboard_drives_and_records_a_robot_running_in_another_process(tmp_
         tm.wait_for(r"\[idle\] done 0 discarded 0 \| ee [+-]\d", 90)
         tm.keys("Enter")
         tm.wait_for(r"\[REC ep 0", 10)
-        tm.hold("f", 1.0)                                  # down
-        time.sleep(0.5)
+        z0 = _position(tm.status())[2]
+        tm.hold_until("f", lambda p: p[2] < z0 - 0.07)      # down, 7 cm
+        _settled(tm)
         final = tm.finish(r"done 1 discarded 0")
     finally:
         tm.kill()

@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.foxglove_client import FoxgloveClient
@@ -142,3 +143,154 @@ def test_a_hostile_client_cannot_fill_the_log_and_an_old_subprotocol_is_told_why
     handshake = [ln for ln in lines if "handshake failed" in ln]
     assert handshake and "foxglove.sdk.v1 only" in handshake[0] and "foxglove.websocket.v1" in handshake[0], handshake
     assert len(lines) < 40, "\n".join(lines)
+
+
+def _fetch_asset(c: FoxgloveClient, uri: str, request_id: int):
+    """The Foxglove protocol's fetchAsset: a binary reply of opcode 0x04 (u32 request id, u8 status, u32
+    error length, error, data)."""
+    import struct
+
+    async def go():
+        await c.ws.send(json.dumps({"op": "fetchAsset", "uri": uri, "requestId": request_id}))
+        while True:
+            m = await asyncio.wait_for(c.ws.recv(), 30)
+            if isinstance(m, bytes) and m[0] == 0x04 and struct.unpack_from("<I", m, 1)[0] == request_id:
+                status, n = struct.unpack_from("<BI", m, 5)
+                return status, m[10:10 + n].decode(), m[10 + n:]
+    return go()
+
+
+def _pybullet_mesh_bounds(obj: Path) -> np.ndarray:
+    """(2, 3) bounds of an OBJ's vertices as PyBullet's own loader reads it (a concave triangle mesh)."""
+    import pybullet as pb
+
+    client = pb.connect(pb.DIRECT)
+    try:
+        shape = pb.createCollisionShape(pb.GEOM_MESH, fileName=str(obj), flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+                                        physicsClientId=client)
+        body = pb.createMultiBody(0, shape, physicsClientId=client)
+        return np.asarray(pb.getAABB(body, physicsClientId=client))      # a triangle mesh's: no margin
+    finally:
+        pb.disconnect(client)
+
+
+def test_the_view_shows_the_pandas_own_meshes_and_its_urdf(tmp_path):
+    """The scene's link entities name meshes the server hands out (fetchAsset), each a GLB whose vertices span
+    what PyBullet itself loads from pybullet_data for that link; /robot_description is a URDF whose meshes are
+    those same URIs; and the scene stays small (the meshes are fetched once, not streamed)."""
+    import xml.etree.ElementTree as ET
+
+    from sim.faces.meshes import panda_visuals
+
+    sim, port = _sim(tmp_path)
+
+    async def session():
+        c = await _connect(port)
+        await c.wait_for_channels({"/panda/scene", "/robot_description", "/tf"})
+        await c.subscribe({"/panda/scene", "/robot_description", "/tf"})
+        got = await c.receive(4.0)
+        assets = {}
+        for k, e in enumerate({e.models[0].url for r in got if r.topic == "/panda/scene"
+                               for e in c.decode(r).entities if e.models}):
+            assets[e] = await _fetch_asset(c, e, k + 1)
+        missing = await _fetch_asset(c, "package://lfd_panda/meshes/nothing.glb", 999)
+        await c.close()
+        return c, got, assets, missing
+
+    try:
+        c, got, assets, missing = asyncio.run(session())
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=30)
+    visuals = {lv.uri: lv for lv in panda_visuals()}
+    assert set(assets) == set(visuals) and len(visuals) == 11
+    assert missing[0] != 0                                              # an unknown URI is an error, not data
+    for uri, (status, error, data) in assets.items():
+        assert status == 0 and data[:4] == b"glTF", (uri, error)
+        doc = json.loads(data[20:20 + int.from_bytes(data[12:16], "little")])
+        lo = np.min([a["min"] for a in doc["accessors"] if "min" in a], axis=0)
+        hi = np.max([a["max"] for a in doc["accessors"] if "max" in a], axis=0)
+        gl = np.stack([[lo[0], -hi[2], lo[1]], [hi[0], -lo[2], hi[1]]])    # glTF +Y up back to the link's +Z up
+        assert np.allclose(gl, _pybullet_mesh_bounds(visuals[uri].mesh), atol=1e-4), uri
+    urdf = [json.loads(r.data)["data"] for r in got if r.topic == "/robot_description"]
+    assert urdf, "no /robot_description"
+    meshes = {m.get("filename") for m in ET.fromstring(urdf[0]).iter("mesh")}
+    assert meshes == set(visuals)
+    scene = [r for r in got if r.topic == "/panda/scene"]
+    rate = sum(len(r.data) for r in scene) / 4.0
+    assert rate < 60_000, f"the scene streams {rate:.0f} B/s"          # meshes by reference, a still arm's path
+
+
+LAYOUT = ROOT / "config" / "foxglove" / "panda-live.json"
+PANEL_TYPES = {"3D", "Teleop", "Plot", "Publish", "RosOut", "RawMessages"}     # Lichtblick's / Foxglove's ids
+TELEOP_FIELDS = {f"{kind}-{axis}" for kind in ("linear", "angular") for axis in "xyz"}
+
+
+def _panels(node) -> list[str]:
+    return [node] if isinstance(node, str) else _panels(node["first"]) + _panels(node["second"])
+
+
+def test_the_layout_file_opens_every_panel_on_what_the_view_serves(tmp_path):
+    """config/foxglove/panda-live.json, the layout the view's first /log line names: a layout file as
+    Lichtblick's importer checks it (configById, globalVariables, playbackConfig.speed, a panel tree whose every
+    leaf is configured); 3D with the scene and /tf, frame labels off; Teleop on /cmd_vel moving along x and y;
+    Plot of speed, distance and V(x) on fields Foxglove's own parser finds in the advertised schema; Publish
+    presets that the view's decoders accept; Log and Raw Messages on advertised topics."""
+    from sim.bus.messages import INPUT_MESSAGES, MessageError
+    from sim.faces.foxglove import CMD_VEL_TOPIC, LAYOUT_FILE, greeting
+
+    assert LAYOUT_FILE == LAYOUT and str(LAYOUT) in greeting("panda")
+    layout = json.loads(LAYOUT.read_text())
+    assert isinstance(layout["configById"], dict) and isinstance(layout["globalVariables"], dict)
+    assert isinstance(layout["playbackConfig"]["speed"], (int, float)) and isinstance(layout["userNodes"], dict)
+    leaves = _panels(layout["layout"])
+    assert sorted(leaves) == sorted(layout["configById"]), "every panel in the tree is configured, and only those"
+    kinds = {p.split("!")[0] for p in leaves}
+    assert kinds == PANEL_TYPES, kinds
+    cfg = layout["configById"]
+
+    sim, port = _sim(tmp_path)
+
+    async def advertised():
+        c = await _connect(port)
+        await c.wait_for_channels({"/panda/metrics", "/panda/scene", "/tf", "/log", "/panda/state"})
+        await c.close()
+        return {ch["topic"]: ch for ch in c.channels.values()}
+
+    try:
+        channels = asyncio.run(advertised())
+    finally:
+        sim.terminate()
+        sim.communicate(timeout=30)
+
+    three_d = cfg["3D!panda"]
+    assert three_d["followTf"] == "world" and three_d["topics"]["/panda/scene"]["visible"]
+    assert three_d["scene"]["transforms"]["showLabel"] is False and three_d["cameraState"]["distance"] < 5
+    assert "/tf" in channels and "/panda/scene" in channels
+    teleop = cfg["Teleop!cmdvel"]
+    assert teleop["topic"] == CMD_VEL_TOPIC and teleop["publishRate"] >= 5
+    buttons = {teleop[b]["field"] for b in ("upButton", "downButton", "leftButton", "rightButton")}
+    assert buttons == {"linear-x", "linear-y"} and buttons <= TELEOP_FIELDS
+    assert teleop["upButton"]["value"] > 0 > teleop["downButton"]["value"]
+
+    plotted = {p["value"] for p in cfg["Plot!metrics"]["paths"] if p["enabled"]}
+    ch = channels["/panda/metrics"]
+    fields = foxglove_parse([{"name": ch["schemaName"], "schema": json.loads(ch["schema"])}])[ch["schemaName"]]
+    known = {f"/panda/metrics.{f.split(':')[0]}" for f in fields["types"][ch["schemaName"]]}
+    assert {"/panda/metrics.speed", "/panda/metrics.distance", "/panda/metrics.lyapunov"} <= plotted <= known
+
+    presets = [c for k, c in cfg.items() if k.startswith("Publish!")]
+    assert {json.loads(p["value"]).get("action") for p in presets} >= {"start", "stop", "discard"}
+    for p in presets:
+        assert p["topicName"] in ("/panda/episode/control", "/panda/push"), p
+        value = json.loads(p["value"])
+        if p["datatype"] == "lfd.EpisodeControl":
+            INPUT_MESSAGES[p["datatype"]].decode(p["value"], p["topicName"])
+        else:                                   # {} is the view's default push; any other must decode
+            assert value == {} or INPUT_MESSAGES[p["datatype"]].decode(p["value"], p["topicName"])
+    try:
+        INPUT_MESSAGES["lfd.EpisodeControl"].decode('{"action": "explode"}', "x")
+        raise AssertionError("a preset the view refuses would pass this check")
+    except MessageError:
+        pass
+    assert cfg["RosOut!log"]["topicToRender"] == "/log" and cfg["RawMessages!state"]["topicPath"] in channels

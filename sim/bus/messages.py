@@ -106,6 +106,7 @@ def topic(key: str) -> str:
 TF_TOPIC = "/tf"
 EPISODES_TOPIC = "/episodes"
 LOG_TOPIC = "/log"
+ROBOT_DESCRIPTION_TOPIC = "/robot_description"  # the URDF (std_msgs/msg/String), for a viewer's URDF layer
 
 
 # ---------------------------------------------------------------- schema pieces
@@ -716,6 +717,14 @@ INPUT_MESSAGES: dict[str, type[Message]] = {m.SCHEMA_NAME: m for m in (Twist, Ep
 
 # ---------------------------------------------------------------- what the live view shows (not recorded)
 LIVE_SCHEMAS: dict[str, dict] = {
+    "std_msgs/msg/String": {
+        "title": "std_msgs/msg/String",
+        "description": "A text; on /robot_description the robot's URDF (its meshes are package:// URIs the "
+                       "live view serves).",
+        "type": "object",
+        "properties": {"data": {"type": "string"}},
+        "required": ["data"],
+    },
     "lfd.LiveMetrics": {
         "title": "lfd.LiveMetrics",
         # one type per field: the viewers' JSON-schema parsers (Foxglove's, Lichtblick's) drop a channel

@@ -4,17 +4,23 @@
 WebSocket server (subprotocol ``foxglove.sdk.v1``; host 127.0.0.1 unless one is given; nothing listens
 unless asked). Channels, for robot ``panda``:
 
-    /panda/scene          foxglove.SceneUpdate      the arm (a capsule per link, from the joint angles: no
-                                                    URDF needed), table, end-effector path, target and
-                                                    reference path or learned cycle, push force as an arrow
+    /panda/scene          foxglove.SceneUpdate      the Panda's own link meshes (each in its /tf frame,
+                                                    ``frame_locked``; the viewer fetches the GLB files once
+                                                    from this server, :mod:`sim.faces.meshes`), table,
+                                                    end-effector path, target and reference path or learned
+                                                    cycle, push force as an arrow
     /tf                   foxglove.FrameTransforms  every link frame
+    /robot_description    std_msgs/msg/String       the URDF, meshes as package://lfd_panda/... (the 3D
+                                                    panel's URDF layer); sent to each new subscriber
     /panda/ee_pose        foxglove.PoseInFrame
     /panda/state          lfd.RobotState            (JSON, as on zenoh)
     /panda/metrics        lfd.LiveMetrics           speed, push force, distance to target/cycle, V(x)
     /panda/wrench/external lfd.WrenchStamped        the push force as numbers
     /panda/policy/info    lfd.PolicyInfo            the policy's info (when one answers), once a second
     /panda/teleop/stats   lfd.FaceStats             what clients sent, what was dropped and why
-    /log                  foxglove.Log              the process's warnings and the face's own events
+    /log                  foxglove.Log              the process's warnings and the face's own events; its
+                                                    first line names the layout file (config/foxglove/
+                                                    panda-live.json) that opens every panel set up
 
 all at ``rate`` Hz (default 30; info and stats at 1 Hz), each message's log time being the wall-clock
 instant the robot handed the state over (a client's receive time minus it is the view's latency).
@@ -54,6 +60,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -63,6 +70,7 @@ from sim.bus.limits import VelocityLimiter, VelocityLimits
 from sim.bus.messages import (
     LOG_TOPIC,
     MAX_PAYLOAD_BYTES,
+    ROBOT_DESCRIPTION_TOPIC,
     TF_TOPIC,
     FOXGLOVE_TELEOP_SOURCE,
     WORLD_FRAME,
@@ -80,6 +88,7 @@ from sim.bus.messages import (
     topic,
     vec3,
 )
+from sim.faces.meshes import PandaAssets, robot_description
 
 log = logging.getLogger("sim.faces.foxglove")
 
@@ -89,8 +98,9 @@ CMD_VEL_TOPIC = "/cmd_vel"                  # Foxglove's Teleop panel publishes 
 MAX_CLIENT_MESSAGE = 4096                   # bytes: a Twist is ~100
 MAX_CLIENT_CHANNELS = 64                    # advertised client channels remembered (over all clients)
 DEFAULT_PUSH = (0.0, 30.0, 0.0)             # N: what an empty push request applies
-LINK_RADIUS = 0.045                         # m: the capsules the arm is drawn with
 PATH_SECONDS = 20.0                         # s of end-effector path shown
+PATH_STEP = 0.001                           # m between the path's points (the scene's bulk: 24 B a point a frame)
+LAYOUT_FILE = Path(__file__).resolve().parents[2] / "config" / "foxglove" / "panda-live.json"
 SUBPROTOCOL = "foxglove.sdk.v1"             # the only one foxglove-sdk's server speaks (no setting for others)
 HANDSHAKE_NOTE = (f"this view speaks the WebSocket subprotocol {SUBPROTOCOL} only: a client that offers only "
                   "the older foxglove.websocket.v1 (Foxglove Studio and Lichtblick releases before they added "
@@ -190,6 +200,14 @@ def _quat_from_z(d: np.ndarray) -> tuple[float, float, float, float]:
     return _quat_between(np.array([0.0, 0.0, 1.0]), d)
 
 
+def _quat_from_rpy(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of the URDF rotation rpy (fixed axes x, then y, then z)."""
+    cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
 def _quat_between(a: np.ndarray, d: np.ndarray) -> tuple[float, float, float, float]:
     c = float(np.dot(a, d))
     if c < -0.999999:      # opposite: half a turn about any axis perpendicular to a
@@ -269,12 +287,23 @@ class LiveView:
         self.ch_wrench = json_channel(topic(k.wrench_external), WrenchStamped.SCHEMA_NAME)
         self.ch_info = json_channel(topic(k.policy_info), "lfd.PolicyInfo")
         self.ch_stats = json_channel(f"/{k.robot}/teleop/stats", "lfd.FaceStats")
+        self.ch_urdf = json_channel(ROBOT_DESCRIPTION_TOPIC, "std_msgs/msg/String")
+        self.assets = PandaAssets()            # the link meshes, fetched by viewers through the server
         self.client_topics = {CMD_VEL_TOPIC: self._on_twist, topic(k.episode_control): self._on_episode,
                               f"/{k.robot}/push": self._on_push}
 
         view = self
 
         class Listener(ServerListener):
+            def on_subscribe(self, client, channel) -> None:
+                # latched: a new subscriber gets the URDF and the greeting (which names the layout) next frame
+                if channel.topic == ROBOT_DESCRIPTION_TOPIC:
+                    view._urdf_due = True
+                elif channel.topic == view.ch_scene.topic():
+                    view._links_due = True
+                elif channel.topic == LOG_TOPIC:
+                    view._hello_due = True
+
             def on_client_advertise(self, client, channel) -> None:
                 with view._channels_lock:
                     if len(view._channels) >= MAX_CLIENT_CHANNELS:
@@ -297,7 +326,7 @@ class LiveView:
             self.server = foxglove.start_server(
                 name=settings.name, host=settings.host, port=settings.port,
                 capabilities=[Capability.ClientPublish], supported_encodings=["json"],
-                server_listener=Listener(), context=self.ctx)
+                server_listener=Listener(), asset_handler=self.assets, context=self.ctx)
         except Exception as e:     # the SDK's own error type: a port in use, a host not of this machine
             raise FaceError(f"Foxglove view: cannot listen on {settings.host}:{settings.port} ({e})") from None
         self.port = self.server.port
@@ -305,6 +334,8 @@ class LiveView:
             log.warning("Foxglove view listens on %s:%d: anyone who reaches it can drive the arm "
                         "(within the robot's limits)", settings.host, self.port)
         self._twin = None           # made at the first frame (see _twin_of)
+        self._urdf = json.dumps({"data": robot_description()}).encode()
+        self._urdf_due = self._hello_due = self._links_due = True
         self._tap = _LogTap()
         logging.getLogger().addHandler(self._tap)
         self._cmd_pub = session.declare_publisher(k.cmd_ee_velocity)
@@ -371,12 +402,14 @@ class LiveView:
                 if now - last_stats >= 1.0:
                     self._log_stats()
                     last_stats = now
+                self._latched()
                 self._drain_log()
                 if item is None or item[1].seq == last_seq:
                     continue
                 wall_ns, state, push = item
                 last_seq = state.seq
-                path.append(tuple(state.ee_position))
+                if not path or math.dist(path[-1], state.ee_position) > PATH_STEP:   # a still arm adds nothing
+                    path.append(tuple(state.ee_position))
                 if now - last_static >= 1.0:
                     static = True
                     last_static = now
@@ -427,29 +460,14 @@ class LiveView:
             self.ch_metrics.log(json.dumps(metrics).encode(), log_time=wall_ns)
 
     def _scene(self, ts, poses, x: np.ndarray, push: np.ndarray, path: deque, static: bool):
-        from foxglove.messages import (ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive,
-                                       Point3, Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive,
-                                       Vector3)
+        from foxglove.messages import (ArrowPrimitive, Color, CubePrimitive, LinePrimitive, Point3, Pose,
+                                       Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Vector3)
 
         def pose(p, q=(0.0, 0.0, 0.0, 1.0)) -> Pose:
             return Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
                         orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
 
-        white, dark = Color(r=0.92, g=0.92, b=0.95, a=1.0), Color(r=0.25, g=0.25, b=0.3, a=1.0)
-        d = 2 * LINK_RADIUS
-        cylinders, spheres = [], []
-        for p, j in self._twin.bones:
-            a, b = np.asarray(poses[p][0]), np.asarray(poses[j][0])
-            seg = b - a
-            n = float(np.linalg.norm(seg))
-            cylinders.append(CylinderPrimitive(pose=pose((a + b) / 2, _quat_from_z(seg / n)),
-                                               size=Vector3(x=d, y=d, z=n), bottom_scale=1.0, top_scale=1.0,
-                                               color=white))
-            spheres.append(SpherePrimitive(pose=pose(a), size=Vector3(x=d * 1.05, y=d * 1.05, z=d * 1.05), color=dark))
-        entities = [SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="arm", cylinders=cylinders, spheres=spheres,
-                                cubes=[CubePrimitive(pose=pose(poses[-1][0], tuple(poses[-1][1])),
-                                                     size=Vector3(x=0.02, y=0.08, z=0.02), color=dark)]),
-                    SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="ee_path", lines=[LinePrimitive(
+        entities = [SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="ee_path", lines=[LinePrimitive(
                         thickness=0.004, points=[Point3(x=p[0], y=p[1], z=p[2]) for p in path],
                         color=Color(r=0.1, g=0.5, b=1.0, a=1.0))] if len(path) > 1 else [])]
         f = float(np.linalg.norm(push))
@@ -462,6 +480,9 @@ class LiveView:
                                          head_length=0.25 * length, head_diameter=0.03,
                                          color=Color(r=1.0, g=0.3, b=0.1, a=1.0)))
         entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="push", arrows=arrows))
+        if self._links_due:          # once per new subscriber: they stay (and follow /tf) until replaced
+            self._links_due = False
+            entities.extend(self._links(ts))
         if static:
             from sim.world.scene import TABLE_CENTER, TABLE_HALF_EXTENTS
 
@@ -483,10 +504,42 @@ class LiveView:
             entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="target", spheres=target, lines=lines))
         return SceneUpdate(entities=entities)
 
+    def _links(self, ts) -> list:
+        """The Panda's own meshes, one entity per link in its /tf frame (``frame_locked``: they follow the
+        frame as /tf moves it, so they are sent once to each new subscriber, not every frame: a viewer
+        rebuilds a model it is sent again); the viewer fetches each mesh once by its ``package://`` URI
+        from this server (:class:`~sim.faces.meshes.PandaAssets`)."""
+        from foxglove.messages import ModelPrimitive, Pose, Quaternion, SceneEntity, Vector3
+
+        out = []
+        for lv in self.assets.visuals:
+            q = _quat_from_rpy(*lv.rpy)
+            out.append(SceneEntity(timestamp=ts, frame_id=lv.link, id=f"link/{lv.link}", frame_locked=True,
+                                   models=[ModelPrimitive(
+                                       pose=Pose(position=Vector3(x=lv.xyz[0], y=lv.xyz[1], z=lv.xyz[2]),
+                                                 orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])),
+                                       scale=Vector3(x=1.0, y=1.0, z=1.0), url=lv.uri,
+                                       media_type="model/gltf-binary")]))
+        return out
+
     def _log_stats(self) -> None:
         stats = {"timestamp": stamp(time.time()), "received": self.received, "dropped": self.drops.counts(),
                  "commands": self.commands, "clients": len({c for c, _ in list(self._channels)})}
         self.ch_stats.log(json.dumps(stats).encode(), log_time=time.time_ns())
+
+    def _latched(self) -> None:
+        """What a subscriber gets once when it subscribes: the URDF, and the greeting on /log that names
+        the layout file to open."""
+        from foxglove.messages import Log, LogLevel, Timestamp
+
+        if self._urdf_due and self.ch_urdf.has_sinks():
+            self._urdf_due = False
+            self.ch_urdf.log(self._urdf, log_time=time.time_ns())
+        if self._hello_due and self.ch_log.has_sinks():
+            self._hello_due = False
+            s = stamp(time.time())
+            self.ch_log.log(Log(timestamp=Timestamp(s["sec"], s["nsec"]), level=LogLevel.Info, name="lfd-panda",
+                                message=greeting(self.keys.robot)), log_time=time.time_ns())
 
     def _drain_log(self) -> None:
         from foxglove.messages import Log, LogLevel, Timestamp
@@ -617,6 +670,12 @@ class LiveView:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def greeting(robot: str) -> str:
+    """The first /log line of the view: what it is and the layout that shows it."""
+    return (f"lfd-panda live view of robot {robot}. Layout with every panel set up: {LAYOUT_FILE} "
+            "(Lichtblick or Foxglove: Layouts -> Import from file)")
 
 
 def _is_loopback(host: str) -> bool:
