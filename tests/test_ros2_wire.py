@@ -6,6 +6,7 @@ as published by rosidl for Jazzy (identical across the third-party tables that q
 GID and payload of ROS 2 Jazzy's demo talker (rmw_zenoh_cpp 0.2.13, domain 87), a public capture."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -140,3 +141,40 @@ def test_names_and_domains_rmw_zenoh_cannot_carry_are_refused(monkeypatch):
         with pytest.raises(rz.Ros2SetupError):
             rz.domain_id(bad)
     assert np.isfinite(ros2.MAX_ABS)
+
+
+def test_ros2_names_follow_rmws_rules_with_a_one_line_error_naming_the_name():
+    """rmw_validate_full_topic_name / rmw_validate_node_name: ASCII letters, digits and '_' (no locale: Python's
+    Unicode isalnum would pass 'ö' and '²'), no token starting with a digit, topics ≤ 247 and node names ≤ 255
+    characters. A name rcl refuses is an endpoint no ROS node can ever match: refused here, loudly."""
+    bad_topics = {"/arm/pöse": "'ö' at 6", "/x²": "'²' at 2", "/" + "a" * 300: "at most 247 characters, not 301",
+                  "/a/1b": "starts with a digit (at 3)", "/a-b": "'-' at 2", "/a/~b": "'~' at 3", "": "empty"}
+    for name, why in bad_topics.items():
+        with pytest.raises(rz.Ros2SetupError) as e:
+            rz.check_topic(name)
+        msg = str(e.value)
+        assert why in msg and "\n" not in msg and len(msg) < 200, msg
+        assert (name[:40] if len(name) > 60 else name) in msg
+    assert rz.check_topic("/" + "a" * 246) and rz.check_topic("/_private/x9")
+    bad_nodes = {"pöse": "'ö' at 1", "9lives": "start with a digit", "a" * 300: "at most 255 characters, not 300",
+                 "ns/node": "'/' at 2", "": "empty"}
+    for name, why in bad_nodes.items():
+        with pytest.raises(rz.Ros2SetupError, match=re.escape(why)):
+            rz.check_node_name(name)
+    assert rz.check_node_name("a" * 255) and rz.check_node_name("_hidden_node")
+    with pytest.raises(rz.Ros2SetupError, match="namespace"):
+        rz.check_namespace("/lab/")
+    assert rz.check_namespace("/") == "/" and rz.check_namespace("/lab") == "/lab"
+
+
+def test_a_bad_ros2_name_on_the_command_line_is_one_line_and_exit_2():
+    import subprocess
+    import sys
+
+    for argv in (["sim.cli", "run", "--ros2", "--ros-node", "pöse", "--duration", "0.1"],
+                 ["sim.cli", "run", "--ros2", "--robot", "x²", "--duration", "0.1", "--listen", "tcp/127.0.0.1:0",
+                  "--connect", "tcp/127.0.0.1:1"]):
+        r = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=120)
+        errors = [ln for ln in r.stderr.splitlines() if "error" in ln]
+        assert r.returncode == 2 and len(errors) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert "ROS 2" in errors[0] and ("pöse" in errors[0] or "x²" in errors[0]), errors

@@ -100,20 +100,72 @@ def domain_id(value: int | str | None) -> int:
     return d
 
 
+# rmw's limits (rmw/validate_full_topic_name.h, validate_node_name.h, validate_namespace.h)
+MAX_TOPIC_LENGTH = 255 - 8          # RMW_TOPIC_MAX_NAME_LENGTH: 8 reserved for prefixes
+MAX_NODE_NAME_LENGTH = 255          # RMW_NODE_NAME_MAX_NAME_LENGTH
+MAX_NAMESPACE_LENGTH = MAX_TOPIC_LENGTH - 2     # RMW_NAMESPACE_MAX_LENGTH
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_")   # ASCII, no locale
+
+
+def _shown(name: str) -> str:
+    return repr(name) if len(name) <= 60 else f"{name[:40]!r}... ({len(name)} characters)"
+
+
+def _topic_problem(name: str, what: str, max_length: int) -> str | None:
+    """What rmw's ``rmw_validate_full_topic_name`` refuses in ``name`` (None: valid), in its order of checks."""
+    if not name:
+        return f"{what} must not be empty"
+    if name[0] != "/":
+        return f"{what} must be absolute (lead with '/')"
+    if name[-1] == "/":
+        return f"{what} must not end with '/'"
+    for i, c in enumerate(name):
+        if c not in _NAME_CHARS and c != "/":
+            return f"{what} must contain only ASCII letters, digits, '_' and '/' ({c!r} at {i})"
+    for i in range(len(name) - 1):
+        if name[i] == "/" and name[i + 1] == "/":
+            return f"{what} must not contain repeated '/' (at {i + 1})"
+        if name[i] == "/" and name[i + 1].isdigit():
+            return f"{what} must not have a token that starts with a digit (at {i + 1})"
+    if len(name) > max_length:
+        return f"{what} must be at most {max_length} characters, not {len(name)}"
+    return None
+
+
 def check_topic(name: str) -> str:
-    """A fully qualified ROS 2 topic name (``/a/b``): what rcl would accept, and a key zenoh can carry."""
-    parts = name.split("/")
-    if not name.startswith("/") or name == "/" or any(not p for p in parts[1:]) or not all(
-            p[0].isalpha() or p[0] == "_" for p in parts[1:]) or not all(
-            c.isalnum() or c == "_" for p in parts[1:] for c in p):
-        raise Ros2SetupError(f"{name!r} is not a fully qualified ROS 2 topic name (e.g. /panda/ee_pose)")
+    """A fully qualified ROS 2 topic name (``/a/b``) as rmw validates it (``rmw_validate_full_topic_name``:
+    ASCII letters, digits, ``_``, ``/``; absolute; no empty token, none starting with a digit; at most 247
+    characters) — a name no ROS node could match is refused, with a one-line :class:`Ros2SetupError`."""
+    problem = _topic_problem(name, "a ROS 2 topic name", MAX_TOPIC_LENGTH)
+    if problem is not None:
+        raise Ros2SetupError(f"{_shown(name)}: {problem} (e.g. /panda/ee_pose)")
+    return name
+
+
+def check_namespace(name: str) -> str:
+    """A node namespace as rmw validates it: ``/``, or a topic-like absolute name of at most 245 characters."""
+    if name != "/":
+        problem = _topic_problem(name, "a ROS 2 namespace", MAX_NAMESPACE_LENGTH)
+        if problem is not None:
+            raise Ros2SetupError(f"{_shown(name)}: {problem} (e.g. / or /lab)")
     return name
 
 
 def check_node_name(name: str) -> str:
-    if not name or not (name[0].isalpha() or name[0] == "_") or not all(c.isalnum() or c == "_" for c in name):
-        raise Ros2SetupError(f"{name!r} is not a ROS 2 node name (letters, digits, _; not starting with a digit)")
-    return name
+    """A ROS 2 node name as rmw validates it (``rmw_validate_node_name``: ASCII letters, digits, ``_``; not
+    starting with a digit; at most 255 characters)."""
+    if not name:
+        problem = "must not be empty"
+    elif any(c not in _NAME_CHARS for c in name):
+        bad = next(i for i, c in enumerate(name) if c not in _NAME_CHARS)
+        problem = f"must contain only ASCII letters, digits and '_' ({name[bad]!r} at {bad})"
+    elif name[0].isdigit():
+        problem = "must not start with a digit"
+    elif len(name) > MAX_NODE_NAME_LENGTH:
+        problem = f"must be at most {MAX_NODE_NAME_LENGTH} characters, not {len(name)}"
+    else:
+        return name
+    raise Ros2SetupError(f"{_shown(name)}: a ROS 2 node name {problem} (e.g. panda_sim)")
 
 
 def mangle(name: str) -> str:
@@ -229,8 +281,7 @@ class RosNode:
 
     def __init__(self, session: zenoh.Session, name: str, namespace: str = "/", domain: int = 0):
         self.session, self.name, self.namespace, self.domain = session, check_node_name(name), namespace, domain
-        if namespace != "/":
-            check_topic(namespace)
+        check_namespace(namespace)
         self.zid = str(session.info.zid())
         self._ids = 0
         self.nid = self._next_id()
