@@ -200,8 +200,10 @@ def test_a_person_records_three_episodes_with_the_keyboard_discards_one_and_lear
         below = times[(times >= t_last) & (speeds < 0.02)]
         if below.size and np.any((times >= t_last) & (times < below[0])):
             stopped_after.append(float(below[0] - t_last))
-    # within 0.3 s as a rule; a loaded machine delays one release now and then (0.37 s seen in CI)
-    assert stopped_after and float(np.median(stopped_after)) <= 0.3 and max(stopped_after) <= 0.5, stopped_after
+    # within 0.3 s as a rule (the median); the key's release is the terminal process's own wall-clock timer, and a
+    # loaded machine stalls that process now and then (0.37 s seen in CI, 0.72 s beside a load average of 13 on
+    # 2 cores): the worst release is bounded at 1 s
+    assert stopped_after and float(np.median(stopped_after)) <= 0.3 and max(stopped_after) <= 1.0, stopped_after
 
     info = subprocess.run([sys.executable, "-m", "collect.cli", "info", str(out)], capture_output=True, text=True)
     assert info.returncode == 0, info.stderr
