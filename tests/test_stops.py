@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 
-from bench.stops import BOUND_S, CASES, measure
+from bench.stops import BOUND_S, CASES, _Lines, measure
 from sim.bus.transport import free_port
 
 
@@ -40,12 +40,9 @@ def test_no_thread_of_a_running_robot_can_receive_sigint_or_sigterm():
                           "--ros2", "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect",
                           f"tcp/127.0.0.1:{free_port()}"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                          text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    err = _Lines(p.stderr.readline)                # read in a thread: a silent process must not block the test
     try:
-        t_end = time.monotonic() + 90
-        err = ""
-        while "robot panda up" not in err and time.monotonic() < t_end and p.poll() is None:
-            err += p.stderr.readline()
-        assert "robot panda up" in err, err
+        assert err.wait_for("robot panda up", 90, p), err.text
         time.sleep(1.0)                               # the faces' threads are running
         masks = _blocked(p.pid)
         wanted = (1 << (signal.SIGINT - 1)) | (1 << (signal.SIGTERM - 1))
