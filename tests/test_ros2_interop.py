@@ -151,16 +151,18 @@ def test_an_independent_ros2_peer_sees_decodes_and_drives_the_robot(sdk, router,
         # the SDK's own Twist publisher on /cmd_vel (what teleop_twist_keyboard publishes) moves the arm along +x
         teleop = sdk.ROS2Publisher("/cmd_vel", ros2.TWIST, router_port=router, node_name="sdk_teleop")
         V3 = ros2.TYPESTORE.types["geometry_msgs/msg/Vector3"]
-        t0 = time.monotonic()
+        s0 = _stamp(got)
         for _ in range(75):                                  # 1.5 s at 50 Hz
             teleop.publish(linear=V3(x=0.1, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=0.0))
             time.sleep(0.02)
-        sent_for = time.monotonic() - t0
+        s1 = _stamp(got)
         time.sleep(0.8)                                      # the held command times out (0.5 s): the arm stops
-        p2 = _position(got)
+        p2, s2 = _position(got), _stamp(got)
         d = p2 - p1
-        # 0.1 m/s while the Twists come and for the 0.5 s hold after the last one (less the acceleration ramp)
-        assert 0.5 * 0.1 * sent_for < d[0] < 0.1 * (sent_for + 0.6), f"moved {1e3 * d} mm in {sent_for:.2f} s"
+        # 0.1 m/s while the Twists come and for the 0.5 s hold after the last one (less the acceleration ramp), in
+        # the robot's own time (its pose stamps): a robot that a loaded machine slows moves less per wall second
+        sent_for = s1 - s0
+        assert 0.5 * 0.1 * sent_for < d[0] < 0.1 * (s2 - s0) + 0.005, f"moved {1e3 * d} mm in {sent_for:.2f} s"
         assert abs(d[1]) < 0.01 and abs(d[2]) < 0.01, f"moved {1e3 * d} mm"
         teleop.close()
         for sub in subs:
@@ -174,6 +176,12 @@ def test_an_independent_ros2_peer_sees_decodes_and_drives_the_robot(sdk, router,
     assert dropped.get("malformed", 0) == 80, dropped              # garbage, wrong layout x2, NaN
     assert dropped.get("foreign", 0) == 20, dropped
     assert stats["ros2"]["commands"] == {"cmd_vel": 75}, stats["ros2"]
+
+
+def _stamp(got) -> float:
+    """The robot's clock: the stamp (s) of the newest end-effector pose received."""
+    h = got["/panda/ee_pose"][-1].header.stamp
+    return h.sec + 1e-9 * h.nanosec
 
 
 def _position(got):
@@ -210,7 +218,9 @@ def test_an_independent_ros2_peer_is_driven_by_the_policy(sdk, router, reach_mod
             pub.publish(**pose(k))
             time.sleep(0.005)
         _wait(lambda: len(cmds) >= 150, 10, "the policy's TwistStamped answers")
-        answers = [c for c in cmds if c.header.stamp.sec == 100]
+        # the last answer that moves (on a loaded machine the watchdog's zeros, stamped alike, may follow already)
+        answers = [c for c in cmds if c.header.stamp.sec == 100 and
+                   (c.twist.linear.x, c.twist.linear.y, c.twist.linear.z) != (0.0, 0.0, 0.0)]
         last = answers[-1]
         v = np.array([last.twist.linear.x, last.twist.linear.y, last.twist.linear.z])
         assert last.header.frame_id == "world" and last.header.stamp.nanosec % 5_000_000 == 0   # the pose's stamp
