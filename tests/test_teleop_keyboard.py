@@ -109,12 +109,13 @@ def _position(m: re.Match) -> np.ndarray:
 
 
 def _settled(tm: Tmux, timeout: float = 15.0) -> re.Match:
-    """The status line once the arm has stopped: its speed near zero and its position unchanged over 0.3 s
-    (on a loaded machine a released key's last repeats, and the line itself, may come late)."""
+    """The status line once the arm has stopped: its speed near zero and its position unchanged over 0.15 s
+    (on a loaded machine a released key's last repeats, and the line itself, may come late). No longer than
+    that: every pause is a standstill inside the demonstration, which the learned motion then has to cross."""
     t_end = time.monotonic() + timeout
     before = None
     while time.monotonic() < t_end:
-        time.sleep(0.3)
+        time.sleep(0.15)
         m = tm.status()
         if m is not None and float(m["speed_now"]) < 0.003:
             if before is not None and np.linalg.norm(_position(m) - _position(before)) < 0.001:
