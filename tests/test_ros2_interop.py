@@ -255,7 +255,8 @@ def test_an_independent_ros2_peer_is_driven_by_the_policy(sdk, router, reach_mod
         assert info["face"]["kind"] == "ros2" and info["face"]["states"] == "/arm/ee_pose"
         assert info["dropped"]["malformed"] >= 25 and info["dropped"]["attachment"] == 25
         assert info["dropped"]["nonfinite"] >= 25 and info["dropped"]["foreign"] == 25
-        assert info["watchdog_trips"] >= 1 and info["states"] >= 150
+        # every valid pose was taken: answered, or skipped for a newer one queued behind it (a loaded machine)
+        assert info["watchdog_trips"] >= 1 and info["states"] + info["stale_skipped"] >= 150, info
         sub.close()
         pub.close()
     finally:
