@@ -35,6 +35,7 @@ import ctypes.util
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -83,7 +84,12 @@ class _SignalTaker:
         """The last-resort bound: a process still alive ``force_after`` s after the signal exits."""
         time.sleep(self.force_after)
         _say(f"{self.name}: still running {self.force_after:g} s after {sig}: exiting now "
-             f"(files may be incomplete)")
+             f"(files may be incomplete); where each thread was:")
+        try:
+            import faulthandler
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)   # what held the stop up
+        except (OSError, ValueError):
+            pass
         os._exit(1)
 
     def wait_loop(self) -> None:
