@@ -15,6 +15,7 @@ from pathlib import Path
 
 from collect.mcap_io import RecordingError
 from sim.errors import first_line
+from sim.faces.camera import CameraError
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
@@ -39,6 +40,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from sim.bus.transport import add_zenoh_arguments
+    from sim.faces.camera import add_camera_argument
 
     p = _Parser(prog="collect", description="Record kinesthetic demonstrations of the "
                                 "simulated Panda into MCAP (opens in Foxglove), inspect, repair and export them.")
@@ -62,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record live zenoh traffic on KEYEXPR instead (e.g. 'panda/**')")
     r.add_argument("--duration", type=float, default=None, metavar="S",
                    help="with --from-zenoh: stop after S seconds (default: until Ctrl-C)")
+    add_camera_argument(r)
     add_zenoh_arguments(r)
 
     t = sub.add_parser("teleop", help="drive the simulated Panda from the keyboard (or Foxglove, or the mouse) "
@@ -87,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--robot", default="panda", help="key prefix (default panda)")
     from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
+    add_camera_argument(t)
     add_zenoh_arguments(t)
 
     i = sub.add_parser("info", help="episodes, durations, rates, gaps, topics and run metadata of a recording")
@@ -120,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             _refuse_to_replace(args.out, args.overwrite)
         return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
                 "export": _export}[args.command](args)
-    except (RecordingError, ValueError, OSError) as e:
+    except (RecordingError, ValueError, OSError, CameraError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
         msg = first_line(e)
@@ -147,6 +151,10 @@ def _record(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.demos < 1:
         raise ValueError(f"--demos must be at least 1, got {args.demos}")
+    if args.camera and args.from_zenoh is not None:
+        raise ValueError("--from-zenoh records the cameras it finds on the bus (sim run --camera ...); "
+                         "--camera renders for --task")
+    _check_cameras(args.camera)
     previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
     try:
         if args.from_zenoh is not None or args.task == "teleop":
@@ -162,13 +170,14 @@ def _record(args: argparse.Namespace) -> int:
                 else:
                     from collect.teleop import record_teleop
 
-                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options)
+                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options,
+                                            cameras=args.camera)
             except TransportError as e:
                 raise RecordingError(str(e)) from None
         else:
             from collect.record import record
             summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
-                             pushes=args.pushes, progress=not args.quiet)
+                             pushes=args.pushes, progress=not args.quiet, cameras=args.camera)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
@@ -184,11 +193,12 @@ def _teleop(args: argparse.Namespace) -> int:
     from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _check_cameras(args.camera)
     previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
     try:
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
-                         robot=args.robot, zenoh_options=options_from_args(args))
+                         robot=args.robot, zenoh_options=options_from_args(args), cameras=args.camera)
     except TransportError as e:
         raise RecordingError(str(e)) from None
     finally:
@@ -196,6 +206,11 @@ def _teleop(args: argparse.Namespace) -> int:
             signal.signal(signal.SIGTERM, previous)
     print(summary.describe())
     return 0
+
+
+def _check_cameras(cameras) -> None:
+    from sim.faces.camera import check_unique
+    check_unique(cameras)           # CameraSpecError: a ValueError, one line
 
 
 def _main_thread() -> bool:

@@ -8,6 +8,7 @@ schemas from :mod:`sim.bus.messages`), so a served run opens in Foxglove and ``l
     <robot>/cmd/ee_velocity  -> /<robot>/cmd/ee_velocity (lfd.VelocityCommand)
     <robot>/wrench/external  -> /<robot>/wrench/external (lfd.WrenchStamped)
     <robot>/episode          -> /episodes (lfd.EpisodeEvent) and the episode metadata records
+    <robot>/camera/*/*       -> camera images, calibrations and frames (:mod:`collect.cameras`)
 
 Messages are stamped with their own time (the robot's simulation time). zenoh callbacks only queue
 samples; the file is written from the calling thread. Anything else on the key expression (other
@@ -33,7 +34,7 @@ import zenoh
 
 from collect.mcap_io import RecordingError, RecordingWriter, RunMetadata
 from sim.bus.boundary import DropLog, Inbox
-from sim.bus.messages import (DEFAULT_ROBOT, EpisodeEvent, Keys, MessageError, RobotState,
+from sim.bus.messages import (DEFAULT_ROBOT, MAX_IMAGE_BYTES, EpisodeEvent, Keys, MessageError, RobotState,
                               TwistInFrame, VelocityCommand, WrenchStamped, ee_pose_from_state,
                               joint_states_from_state, topic)
 from sim.bus.transport import ZenohOptions, open_session, query_json
@@ -124,6 +125,8 @@ class _Sink:
         self.last_t = 0.0
         self.next_index = 0
         self.on_episode_end: Callable[[], dict] | None = None    # settings for the episode's metadata
+        from collect.cameras import CameraWriter
+        self.cameras = CameraWriter(writer, keys, drops)
 
     def state(self, s: RobotState) -> None:
         if self.auto_episode and self.w.open_episode is None and self.complete + self.aborted == 0:
@@ -185,6 +188,8 @@ class _Sink:
                 self.w.write(self.t_wrench, WrenchStamped.SCHEMA_NAME, wr, wr.t)
             elif key == k.episode:
                 self.episode(EpisodeEvent.decode(payload, key), self.last_t)
+            elif self.cameras.sample(key, payload):
+                pass
             else:
                 self.drops.drop("other keys", f"{key}: not one of {k.robot}'s recorded keys")
         except MessageError as e:
@@ -218,7 +223,7 @@ def record_from_zenoh(keyexpr: str, out: str | Path, duration: float | None,
         raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
     keys = Keys(robot_of(keyexpr))
     drops = DropLog(log, reasons=("other keys", "malformed"))
-    inbox = Inbox(drops, capacity=BACKLOG, budget=BACKLOG_BYTES)
+    inbox = Inbox(drops, max_bytes=MAX_IMAGE_BYTES, capacity=BACKLOG, budget=BACKLOG_BYTES)   # images: the largest
     t0 = time.monotonic()
     interrupted = False
     writer = sink = None

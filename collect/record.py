@@ -15,6 +15,8 @@ actually did and the forces on it:
     /panda/wrench/external  lfd.WrenchStamped         (source "teacher" every sample; "push" while one acts)
     /episodes               lfd.EpisodeEvent          (start / end / abort)
     /log                    foxglove.Log
+    /panda/camera/NAME/...  foxglove.CompressedImage + CameraCalibration (``cameras``: every frame, at its
+                                                        rate in simulation time; :mod:`collect.cameras`)
 
 The teaching controller runs at ``control_rate`` (default 250 Hz; its torques and the hand's force
 are held in between, re-applied at every 1 kHz physics step since PyBullet forgets them after one):
@@ -32,6 +34,11 @@ lies between), ``/tf`` at ``tf_rate``. Measured CPU per recorded second (massage
 sample; the MCAP writer's own share is ~4 µs a message), controller ticks ~20 ms (controller 11,
 reading 4, hand 3, torques 2), held re-sends ~4 ms.
 
+Cameras (``--camera``) are rendered by the camera process of :mod:`sim.faces.camera`
+(:class:`~sim.faces.camera.RenderPipeline`): every frame, at the physics step nearest each camera period,
+from the state of that step; the physics goes on while a frame renders, and waits when two are in flight —
+with cameras a recording runs about as fast as the renderer (some 40 frames per second of 320x240).
+
 Ctrl-C or SIGTERM (caught while recording, acted on between two physics steps so that the MCAP
 writer is never cut mid-record) closes the running episode with an ``abort`` event — it is
 excluded from export — and finalises a valid file.
@@ -39,6 +46,7 @@ excluded from export — and finalises a valid file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
@@ -47,6 +55,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -119,7 +128,7 @@ class RecordSummary:
 
 def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 100.0, gui: bool = False,
            pushes: str = "none", *, progress: bool = True, control_rate: float = CONTROL_RATE,
-           tf_rate: float = TF_RATE) -> RecordSummary:
+           tf_rate: float = TF_RATE, cameras: Sequence = ()) -> RecordSummary:
     """Record ``demos`` kinesthetic demonstrations of ``task`` into ``out`` (see module docstring)."""
     out = Path(out)
     if not out.parent.is_dir():
@@ -143,13 +152,19 @@ def record(task: str, demos: int, out: str | Path, seed: int = 0, rate: float = 
         extra={"task": spec.metadata(), "pushes": {"spec": pushes, "schedule": plan.to_json()},
                "physics_rate_hz": PHYSICS_RATE, "control_rate_hz": PHYSICS_RATE / control_every,
                "tf_rate_hz": PHYSICS_RATE / sample_every / tf_every,
-               "demos_requested": demos})
+               "demos_requested": demos, "cameras": [str(c) for c in cameras]})
     wall0 = time.perf_counter()
     complete, aborted, interrupted, recorded_s = 0, 0, False, 0.0
-    with _stop_on_signals() as stop, World(gui=gui, dt=PHYSICS_DT, seed=seed) as world, \
-            RecordingWriter(out, run) as writer:
+    with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(_stop_on_signals())
+        pipeline = None
+        if cameras:       # first: the camera process must not inherit the open file
+            from sim.faces.camera import RenderPipeline
+            pipeline = stack.enter_context(RenderPipeline(cameras, spec.target.tolist()))
+        world = stack.enter_context(World(gui=gui, dt=PHYSICS_DT, seed=seed))
+        writer = stack.enter_context(RecordingWriter(out, run))
         session = _Session(world, TeachingController(world.panda, orientation=spec.orientation), writer, plan,
-                           sample_every, control_every, tf_every, stop)
+                           sample_every, control_every, tf_every, stop, pipeline)
         if gui:
             _decorate(world, spec, paths)
         setup_s = time.perf_counter() - wall0
@@ -181,7 +196,7 @@ class _Session:
     """One recording in progress: the world, the teaching controller, the file, the push plan."""
 
     def __init__(self, world, controller, writer: RecordingWriter, plan,
-                 sample_every: int, control_every: int, tf_every: int, stop: "_StopRequest"):
+                 sample_every: int, control_every: int, tf_every: int, stop: "_StopRequest", pipeline=None):
         self.world, self.panda, self.controller = world, world.panda, controller
         self.writer, self.plan = writer, plan
         self.sample_every, self.control_every, self.tf_every = sample_every, control_every, tf_every
@@ -189,6 +204,11 @@ class _Session:
         self.stop = stop
         self.seq = 0                        # sample counter over the whole recording (RobotState.seq)
         self.pushes_seen: list[str] = []
+        self.pipeline = pipeline            # cameras (RenderPipeline) or None
+        if pipeline is not None:
+            from collect.cameras import CameraWriter
+            self.cameras = CameraWriter(writer, writer.keys)
+            self.periods = {c.name: 1.0 / c.rate for c in pipeline.cameras}
 
     def teach(self, index: int, teacher, orientation: np.ndarray, settings: dict) -> float:
         """Record one demonstration as episode ``index``; returns its recorded duration (s)."""
@@ -203,6 +223,8 @@ class _Session:
         push_was_on, last_sample_t, push_label = False, t0, ""
         has_pushes = bool(self.plan.pushes)
         control_every, sample_every = self.control_every, self.sample_every
+        pipeline = self.pipeline
+        cam_due = {} if pipeline is None else dict.fromkeys(self.periods, t0)
         for k in range(int(teacher.duration / PHYSICS_DT) + 1):
             if self.stop:
                 raise KeyboardInterrupt
@@ -229,6 +251,13 @@ class _Session:
                 _sample(w, self.ch, state, f_hand, f_push if (push_on or push_was_on) else None, push_label, links)
                 self._log_new_pushes(labels)
                 push_was_on, last_sample_t, self.seq = push_on, world.t, self.seq + 1
+            if cam_due:      # the cameras due at this step (the one nearest each period), from its state
+                names = [n for n, d in cam_due.items() if world.t + PHYSICS_DT / 2 >= d]
+                if names:
+                    for n in names:
+                        cam_due[n] += self.periods[n]
+                    q_now = (r if control else panda.read()).q
+                    self._frames(pipeline.submit(world.t, q_now.tolist(), names))
             # PyBullet forgets torques and forces after one step: held ones are re-sent every step
             if control:
                 panda.apply_torques(tau)
@@ -239,8 +268,14 @@ class _Session:
             else:
                 panda.apply_external_force(f_list, at)
             world.step()
+        if pipeline is not None:
+            self._frames(pipeline.drain())
         w.end_episode(last_sample_t, settings=settings)
         return last_sample_t - t0
+
+    def _frames(self, frames: list) -> None:
+        for name, t, image, calibration, _ in frames:
+            self.cameras.frame(name, t, image, calibration)
 
     def _settle(self, n: int) -> None:
         """Let the arm settle in teaching mode after being put at the start (no hand, not recorded)."""

@@ -35,7 +35,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Sequence, TextIO
 
 import numpy as np
 
@@ -252,6 +252,13 @@ def _run_metadata(task: str | None, every: int, seed: int, robot: str, extra: di
                        rate=NOMINAL_RATE / every, seed=seed, source="teleop", robot=robot, extra=extra)
 
 
+def _task_target(task: str | None) -> list[float] | None:
+    if task is None:
+        return None
+    from sim.world.tasks import get_task
+    return get_task(task).target.tolist()
+
+
 def _every(rate: float) -> int:
     every = NOMINAL_RATE / rate if rate > 0 else 0.5
     if abs(every - round(every)) > 1e-9 or every < 1:
@@ -264,9 +271,10 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
            rate: float = 100.0, seed: int = 0, robot: str = DEFAULT_ROBOT,
            zenoh_options: ZenohOptions | None = None, keyboard: bool = True, demos: int | None = None,
            duration: float | None = None, stop: threading.Event | None = None,
-           stdin: int | None = None, stdout: TextIO | None = None) -> TeleopSummary:
+           stdin: int | None = None, stdout: TextIO | None = None, cameras: Sequence = ()) -> TeleopSummary:
     """Record a teleoperated robot into ``out`` until quit (keyboard), ``demos`` complete episodes,
-    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``."""
+    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``. ``cameras``
+    (:class:`sim.world.camera.CameraSpec`) are rendered here from the robot's states and recorded."""
     out = Path(out)
     if not out.parent.is_dir():
         raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
@@ -300,8 +308,12 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             recorder = TeleopRecorder(writer, session, keys, every,
                                       teaching=lambda: node is not None and node.teaching,
                                       demos=demos, on_done=stop.set)
-            view = None
+            view = camera = None
             try:
+                if cameras:
+                    from sim.faces.camera import CameraFace
+
+                    camera = CameraFace(session, keys, cameras, _task_target(task), stop)
                 if foxglove is not None:
                     from sim.faces.foxglove import FoxgloveSettings, LiveView, policy_info_query, task_overlay
 
@@ -313,8 +325,10 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
                     recorder.follow()
                     if view is not None:
                         view.follow()
+                    if camera is not None:
+                        camera.follow()
                 else:
-                    faces = [recorder] + ([view] if view is not None else [])
+                    faces = [recorder] + [f for f in (view, camera) if f is not None]
                     node, robot_thread = _start_robot(session, keys, task, gui, pushes, teach, seed, stop,
                                                       robot_error, faces)
                 writer.log(0.0, "info", f"teleop recording ({'attached robot' if attach else 'own robot'}); {HELP}")
@@ -335,6 +349,8 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
                     robot_thread.join(30)
                 if view is not None:
                     view.close()
+                if camera is not None:
+                    camera.close()
                 recorder.close()
             if robot_error:
                 raise robot_error[0]
@@ -451,9 +467,9 @@ def _keyboard_loop(term: Terminal, status: StatusLine, session, keys: Keys, reco
 
 def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
                   zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
-                  duration: float | None = None, task: str | None = None):
+                  duration: float | None = None, task: str | None = None, cameras: Sequence = ()):
     """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
     ``demos`` episodes delimited by ``<robot>/episode`` events (or ``<robot>/episode/control``
     requests), sampling states at ``rate`` Hz: :func:`collect.teleop.teleop` without the keyboard."""
     return teleop(out, task=task, gui=gui, rate=rate, seed=seed, robot=robot, zenoh_options=zenoh_options,
-                  keyboard=False, demos=demos, duration=duration)
+                  keyboard=False, demos=demos, duration=duration, cameras=cameras)

@@ -9,6 +9,8 @@ meet:
                                                      <robot>/episode (for other recorders; not back to us)
     <robot>/episode           lfd.EpisodeEvent    events from another tool, followed as they are
     <robot>/cmd/ee_velocity   lfd.VelocityCommand recorded, and counted per ``source`` for each episode
+    <robot>/camera/*/*        camera images and calibrations (``sim run --camera``), recorded inside
+                              episodes (:mod:`collect.cameras`)
 
 States come either from the robot in this process (:meth:`TeleopRecorder.on_tick`, the node's tick
 thread: one deque append every ``every`` ticks) or from zenoh (:meth:`follow`); this recorder's own
@@ -30,10 +32,11 @@ from typing import Callable
 import numpy as np
 import zenoh
 
+from collect.cameras import CameraWriter
 from collect.live import _Sink
 from collect.mcap_io import RecordingWriter
 from sim.bus.boundary import DropLog, Inbox
-from sim.bus.messages import (TF_TOPIC, EpisodeControl, EpisodeEvent, Keys, MessageError, RobotState,
+from sim.bus.messages import (MAX_IMAGE_BYTES, TF_TOPIC, EpisodeControl, EpisodeEvent, Keys, MessageError, RobotState,
                               VelocityCommand, WrenchStamped, frame_transform, frame_transforms)
 from sim.supervisor import supervise
 
@@ -86,6 +89,10 @@ class TeleopRecorder:
         self._announce = session.declare_publisher(keys.episode, allowed_destination=zenoh.Locality.REMOTE)
         self._subs = [session.declare_subscriber(k, self._inbox)
                       for k in (keys.episode_control, keys.episode, keys.cmd_ee_velocity)]
+        # images are the big payloads: a queue of their own, capped for them (a few seconds of frames)
+        self.cameras = CameraWriter(writer, keys, self.drops)
+        self._images = Inbox(self.drops, max_bytes=MAX_IMAGE_BYTES, capacity=256, budget=64 * 1024 * 1024)
+        self._subs.append(session.declare_subscriber(keys.cameras, self._images))
         self.thread = supervise(self._loop, "teleop-recorder", self._stop, self._fatal)
         self.fatal: str | None = None
 
@@ -133,6 +140,13 @@ class TeleopRecorder:
                 break
             if item is not None:
                 self._handle(item[1])
+        while True:
+            try:
+                item = self._images.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None and self.w.open_episode is not None:
+                self.cameras.sample(str(item[1].key_expr), item[1].payload.to_bytes())
         while self._states:
             state, push, teaching = self._states.popleft()
             if push is None:              # a zenoh sample (follow mode)

@@ -4,6 +4,7 @@
     sim run --lockstep --duration 10     each tick waits for the command answering its state
     sim run --pushes human --task reach  start at the task's start pose, push the arm now and then
     sim run --ros2                       also a ROS 2 node (/panda_sim) for tools on rmw_zenoh
+    sim run --camera scene:320x240@15 --camera wrist:320x240@15    images on panda/camera/*/image
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from sim.bus.limits import VelocityLimits
 from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
 from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
+from sim.faces.camera import add_camera_argument
 from sim.faces.foxglove import add_foxglove_argument
 
 
@@ -31,12 +33,24 @@ def _position(text: str) -> tuple[float, float, float]:
     return x, y, z
 
 
+def _task_target(task: str | None) -> list[float] | None:
+    """The task's target (drawn in the camera images), None without a task."""
+    if task is None:
+        return None
+    from sim.world.tasks import get_task
+    return get_task(task).target.tolist()
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):   # one line, not the whole usage (--help shows it)
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sim.node import NodeSettings
 
-    p = argparse.ArgumentParser(prog="sim", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run the robot as a zenoh node")
     r.add_argument("--robot", default=DEFAULT_ROBOT, help="key prefix (default %(default)s)")
     r.add_argument("--lockstep", action="store_true",
@@ -64,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="without a fresh command the arm is in compliant teaching mode (drag it with the "
                         "mouse in --gui) instead of holding still")
     add_foxglove_argument(r)
+    add_camera_argument(r)
     r.add_argument("--tick-log", type=Path, default=None, metavar="FILE",
                    help="stream one row per tick (latency, command, position, push) to FILE (sim.ticklog)")
     a = r.add_argument_group("command authority (the robot's own bounds, whoever commands it)")
@@ -97,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="sim: %(levelname)s: %(message)s", stream=sys.stderr)
     from sim.faces import FaceDied
+    from sim.faces.camera import CameraError
     from sim.node import NodeSettings, run_node
     from sim.process import return_large_blocks_to_the_os
 
@@ -134,6 +150,17 @@ def main(argv: list[str] | None = None) -> int:
                             accept_sources=tuple(args.accept_source), max_payload=args.max_payload,
                             teach_when_idle=args.teach)
     faces = [] if ros is None else [robot_ros_face(ros)]
+    if args.camera:
+        from sim.faces.camera import camera_face, check_unique
+        from sim.world.camera import CameraSpecError
+
+        try:
+            check_unique(args.camera)
+            target = _task_target(args.task)
+        except (CameraSpecError, ValueError) as e:
+            print(f"sim: error: {first_line(e)}", file=sys.stderr)
+            return 2
+        faces.append(camera_face(args.camera, target))
     if args.foxglove is not None:
         from sim.faces.foxglove import robot_face, task_overlay
         faces.append(robot_face(args.foxglove, task_overlay(args.task), limits))
@@ -147,12 +174,15 @@ def main(argv: list[str] | None = None) -> int:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else first_line(e)
         print(f"sim: error: {msg}", file=sys.stderr)
         return 2
+    except CameraError as e:           # the camera process could not start
+        print(f"sim: error: {first_line(e)}", file=sys.stderr)
+        return 2
     except FaceDied as e:              # a face whose worker kept dying stopped the robot
         print(f"sim: fatal: {first_line(e)}", file=sys.stderr)
         return 1
     summary = {k: stats[k] for k in ("ticks", "commands", "malformed", "dropped", "sources", "late", "lost",
                                       "timeouts", "holds", "overruns", "latency_ms", "final_position", "cpu_s",
-                                      "wall_s", "ros2")
+                                      "wall_s", "ros2", "cameras")
                if k in stats}
     print(json.dumps(summary), file=sys.stderr)
     return 0

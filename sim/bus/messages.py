@@ -84,6 +84,26 @@ class Keys:
     def alive(self) -> str:
         return f"{self.robot}/alive"
 
+    # cameras (sim.faces.camera): images and calibrations, one pair of keys per camera
+    def camera_image(self, camera: str) -> str:
+        return f"{self.robot}/camera/{camera}/image"
+
+    def camera_calibration(self, camera: str) -> str:
+        return f"{self.robot}/camera/{camera}/calibration"
+
+    @property
+    def cameras(self) -> str:
+        """Every camera key (a key expression)."""
+        return f"{self.robot}/camera/*/*"
+
+    def camera_of(self, key: str) -> tuple[str, str] | None:
+        """``<robot>/camera/<name>/image`` -> (name, "image"), likewise "calibration"; None otherwise."""
+        parts = key.lstrip("/").split("/")
+        if (len(parts) == 4 and parts[0] == self.robot and parts[1] == "camera"
+                and parts[3] in ("image", "calibration") and 0 < len(parts[2]) <= 64):
+            return parts[2], parts[3]
+        return None
+
     # topics only recorded to MCAP (derived for Foxglove's panels)
     @property
     def joint_states(self) -> str:
@@ -856,6 +876,126 @@ def log(t: float, level: str, message: str, name: str, file: str = "", line: int
             "file": file, "line": int(line)}
 
 
+# ---------------------------------------------------------------- cameras (sim/faces/camera.py publishes them)
+# ``<robot>/camera/<name>/image`` carries foxglove.CompressedImage (JPEG, ``data`` base64 as in Foxglove's
+# JSON encoding) and ``<robot>/camera/<name>/calibration`` foxglove.CameraCalibration (an ideal pinhole, no
+# distortion), both stamped with the simulation time of the state the image was rendered from, in the
+# camera's optical frame ``<name>_camera``. Images are the largest payloads of the system: their cap is
+# their own (MAX_IMAGE_BYTES), the JPEG inside is checked to be one before anyone decodes it.
+MAX_IMAGE_BYTES = 8 * 1024 * 1024
+IMAGE_FORMATS = ("jpeg", "png")
+
+CAMERA_SCHEMAS: dict[str, dict] = {
+    "foxglove.CompressedImage": {
+        "title": "foxglove.CompressedImage",
+        "type": "object",
+        "properties": {
+            "timestamp": _time_schema(),
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+        "required": ["timestamp", "frame_id", "data", "format"],
+    },
+    "foxglove.CameraCalibration": {
+        "title": "foxglove.CameraCalibration",
+        "type": "object",
+        "properties": {
+            "timestamp": _time_schema(),
+            "frame_id": {"type": "string"},
+            "width": {"type": "integer", "minimum": 0},
+            "height": {"type": "integer", "minimum": 0},
+            "distortion_model": {"type": "string"},
+            "D": _number_array(),
+            "K": {**_number_array(), "minItems": 9, "maxItems": 9},
+            "R": {**_number_array(), "minItems": 9, "maxItems": 9},
+            "P": {**_number_array(), "minItems": 12, "maxItems": 12},
+        },
+        "required": ["timestamp", "frame_id", "width", "height", "distortion_model", "D", "K", "R", "P"],
+    },
+}
+
+
+def compressed_image(t: float, frame_id: str, data: bytes, fmt: str = "jpeg") -> bytes:
+    """The JSON payload of a ``foxglove.CompressedImage`` (what goes on zenoh and into MCAP)."""
+    import base64
+
+    return _ENCODE({"timestamp": stamp(t), "frame_id": frame_id, "data": base64.b64encode(data).decode("ascii"),
+                    "format": fmt}).encode()
+
+
+@dataclass
+class CompressedImage:
+    """A decoded ``foxglove.CompressedImage``: stamp, frame, format and the image bytes."""
+
+    t: float
+    frame_id: str
+    format: str
+    data: bytes
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "foxglove.CompressedImage",
+               max_bytes: int = MAX_IMAGE_BYTES) -> "CompressedImage":
+        """Untrusted payload -> image; raises nothing but :class:`MessageError` naming ``key``."""
+        import base64
+        import binascii
+
+        d = parse_json(payload, key, max_bytes)
+        try:
+            fmt = string(_get(d, "format", "image"), "format")
+            if fmt not in IMAGE_FORMATS:
+                raise MessageError(f"format must be one of {IMAGE_FORMATS}, got {fmt[:20]!r}")
+            try:
+                data = base64.b64decode(string(_get(d, "data", "image"), "data"), validate=True)
+            except (binascii.Error, ValueError):
+                raise MessageError("data is not base64") from None
+            magic = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG"}[fmt]
+            if not data.startswith(magic):
+                raise MessageError(f"data is not a {fmt} image")
+            return cls(t=unstamp(_get(d, "timestamp", "image")), frame_id=string(_get(d, "frame_id", "image"),
+                                                                                    "frame_id")[:128],
+                       format=fmt, data=data)
+        except MessageError as e:
+            raise MessageError(f"{key}: {e}") from None
+
+
+@dataclass
+class CameraCalibration:
+    """A decoded ``foxglove.CameraCalibration`` (the fields a recorder and a viewer need)."""
+
+    t: float
+    frame_id: str
+    width: int
+    height: int
+    K: list[float]
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "foxglove.CameraCalibration",
+               max_bytes: int = 16 * 1024) -> "CameraCalibration":
+        """Untrusted payload -> calibration; raises nothing but :class:`MessageError` naming ``key``."""
+        d = parse_json(payload, key, max_bytes)
+        try:
+            size = [integer(_get(d, k, "calibration"), k, 1, 1 << 16) for k in ("width", "height")]
+            K = _finite_array(_get(d, "K", "calibration"), "K", 9)
+            for k, n in (("D", None), ("R", 9), ("P", 12)):
+                _finite_array(_get(d, k, "calibration"), k, n)
+            string(_get(d, "distortion_model", "calibration"), "distortion_model")
+            return cls(t=unstamp(_get(d, "timestamp", "calibration")),
+                       frame_id=string(_get(d, "frame_id", "calibration"), "frame_id")[:128],
+                       width=size[0], height=size[1], K=K)
+        except MessageError as e:
+            raise MessageError(f"{key}: {e}") from None
+
+
+def camera_calibration(t: float, frame_id: str, width: int, height: int, fx: float, fy: float, cx: float,
+                       cy: float) -> dict:
+    """``foxglove.CameraCalibration`` of an ideal pinhole camera (no distortion, R = I, P = [K | 0])."""
+    return {"timestamp": stamp(t), "frame_id": frame_id, "width": int(width), "height": int(height),
+            "distortion_model": "plumb_bob", "D": [0.0, 0.0, 0.0, 0.0, 0.0],
+            "K": [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0], "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "P": [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]}
+
+
 def schema_of(name: str) -> dict:
     """The JSON schema registered for a schema name (ours or Foxglove's)."""
     if name in LFD_MESSAGES:
@@ -866,6 +1006,8 @@ def schema_of(name: str) -> dict:
         return INPUT_MESSAGES[name].SCHEMA
     if name in LIVE_SCHEMAS:
         return LIVE_SCHEMAS[name]
+    if name in CAMERA_SCHEMAS:
+        return CAMERA_SCHEMAS[name]
     raise KeyError(f"unknown schema {name!r}")
 
 

@@ -1,0 +1,355 @@
+"""Cameras of the simulated Panda: presets, their optics, and PyBullet's own software renderer.
+
+A camera is ``NAME:WIDTHxHEIGHT@HZ`` on the command line (:func:`parse_camera_spec`), NAME one of
+:data:`PRESETS`. Every camera is an ideal pinhole with square pixels and no distortion:
+
+    fy = (H / 2) / tan(fov_y / 2),   fx = fy,   cx = (W - 1) / 2,   cy = (H - 1) / 2
+
+(OpenCV/ROS pixel convention: the centre of pixel (0, 0) is at (0, 0); the principal ray hits the
+image centre). Its frame is the *optical* frame of ROS (z forward, x right, y down in the image), so
+a world point ``p`` seen in the camera pose ``(t, R)`` (optical frame in the world) lands at pixel
+
+    (u, v) = (fx X / Z + cx, fy Y / Z + cy),   (X, Y, Z) = Rᵀ (p − t).
+
+The presets (poses of the optical frame in their parent frame, metres; rotations are look-ats):
+
+- ``scene``: fixed in ``world`` at (1.35, 0.65, 1.05), looking at (0.36, 0.0, 0.33) — the workspace in
+  front of the robot, the arm and the task's target; 55° vertical field of view.
+- ``wrist``: on ``panda_hand`` at (0.075, 0.0, 0.015) in the hand frame (beside the flange, as a wrist
+  camera sits on a real hand), looking at (0.0, 0.0, 0.22) — past the finger tips, along the gripper;
+  image "up" is the hand's +x; 75° vertical field of view.
+
+:class:`CameraRig` renders with PyBullet's TinyRenderer (a CPU rasteriser: no GPU, no display, the
+same pixels on every machine) in a PyBullet DIRECT client of its own, holding a visual copy of the
+world — table, floor, the Panda with its visual meshes, the task's target — posed from joint angles
+only: it never touches the robot's physics client and is fed by published states. The rig is what
+the camera process of :mod:`sim.faces.camera` runs, and what tests use to render a state again.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+MAX_PIXELS = 1920 * 1080          # per image: the software renderer's time grows with it
+MAX_CAMERA_RATE = 60.0            # Hz
+JPEG_QUALITY = 90
+CAMERA_FRAME_SUFFIX = "_camera"   # optical frame of camera NAME: NAME_camera
+
+
+class CameraSpecError(ValueError):
+    """A camera spec that cannot be used; the message is one line naming the spec."""
+
+
+@dataclass(frozen=True)
+class CameraPreset:
+    """Where a camera sits and how wide it sees: the optical frame's pose in ``parent``."""
+
+    name: str
+    parent: str                                    # "world" or a link name of the Panda
+    translation: tuple[float, float, float]        # m, in the parent frame
+    rotation: tuple[float, float, float, float]    # x, y, z, w: optical frame axes in the parent frame
+    fov_y_deg: float
+    near: float = 0.02                             # m: clipping planes of the renderer
+    far: float = 6.0
+    description: str = ""
+
+    @property
+    def frame_id(self) -> str:
+        return self.name + CAMERA_FRAME_SUFFIX
+
+
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float]) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) of an optical frame at ``eye`` looking at ``target``, image-up along ``up``."""
+    z = np.asarray(target, dtype=float) - np.asarray(eye, dtype=float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=float))        # right = forward × up (y is down)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return _quat_from_matrix(np.column_stack([x, y, z]))
+
+
+def _quat_from_matrix(m: np.ndarray) -> tuple[float, float, float, float]:
+    """Rotation matrix -> unit quaternion (x, y, z, w) (Shepperd's method, the stable branch)."""
+    t = float(np.trace(m))
+    if t > 0:
+        s = math.sqrt(t + 1.0) * 2
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (m[j, i] + m[i, j]) / s
+        v[k] = (m[k, i] + m[i, k]) / s
+        q = (v[0], v[1], v[2], (m[k, j] - m[j, k]) / s)
+    n = math.sqrt(sum(c * c for c in q))
+    return tuple(float(c / n) for c in q)    # type: ignore[return-value]
+
+
+def quat_matrix(q: Sequence[float]) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) -> 3x3 rotation matrix."""
+    x, y, z, w = (float(c) for c in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+_SCENE_EYE, _SCENE_TARGET = (1.35, 0.65, 1.05), (0.36, 0.0, 0.33)
+_WRIST_EYE, _WRIST_TARGET = (0.075, 0.0, 0.015), (0.0, 0.0, 0.22)
+
+PRESETS: dict[str, CameraPreset] = {
+    "scene": CameraPreset("scene", "world", _SCENE_EYE, look_at(_SCENE_EYE, _SCENE_TARGET, (0.0, 0.0, 1.0)),
+                          fov_y_deg=55.0, near=0.1,
+                          description="fixed on the workspace, in front of and beside the robot"),
+    "wrist": CameraPreset("wrist", "panda_hand", _WRIST_EYE, look_at(_WRIST_EYE, _WRIST_TARGET, (1.0, 0.0, 0.0)),
+                          fov_y_deg=75.0, near=0.01,
+                          description="on the hand, looking along the gripper past the finger tips"),
+}
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera asked for: a preset, an image size and a rate."""
+
+    name: str
+    width: int
+    height: int
+    rate: float          # Hz
+
+    @property
+    def preset(self) -> CameraPreset:
+        return PRESETS[self.name]
+
+    @property
+    def frame_id(self) -> str:
+        return self.preset.frame_id
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in pixels (module docstring)."""
+        fy = (self.height / 2.0) / math.tan(math.radians(self.preset.fov_y_deg) / 2.0)
+        return fy, fy, (self.width - 1) / 2.0, (self.height - 1) / 2.0
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.width}x{self.height}@{self.rate:g}"
+
+
+_SPEC = re.compile(r"^([a-z][a-z0-9_]*):(\d{1,5})x(\d{1,5})@([0-9]*\.?[0-9]+)$")
+
+
+def parse_camera_spec(text: str) -> CameraSpec:
+    """``NAME:WIDTHxHEIGHT@HZ`` -> :class:`CameraSpec`; :class:`CameraSpecError` (one line) otherwise."""
+    m = _SPEC.match(text.strip())
+    if m is None:
+        raise CameraSpecError(f"camera {text[:60]!r}: expected NAME:WIDTHxHEIGHT@HZ, e.g. scene:320x240@15 "
+                              f"(NAME one of {', '.join(PRESETS)})")
+    name, w, h, hz = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
+    if name not in PRESETS:
+        raise CameraSpecError(f"camera {text!r}: no preset {name!r} (presets: {', '.join(PRESETS)})")
+    if w < 16 or h < 16 or w * h > MAX_PIXELS or w % 2 or h % 2:
+        raise CameraSpecError(f"camera {text!r}: {w}x{h} must be even sizes of at least 16x16 and at most "
+                              f"{MAX_PIXELS} pixels (video needs even sizes)")
+    if not 0 < hz <= MAX_CAMERA_RATE:
+        raise CameraSpecError(f"camera {text!r}: rate {hz:g} Hz must be in (0, {MAX_CAMERA_RATE:g}]")
+    return CameraSpec(name, w, h, hz)
+
+
+def parse_camera_specs(texts: Sequence[str]) -> list[CameraSpec]:
+    """Several specs; a camera name given twice is an error (its topics would clash)."""
+    specs = [parse_camera_spec(t) for t in texts]
+    names = [s.name for s in specs]
+    for n in names:
+        if names.count(n) > 1:
+            raise CameraSpecError(f"camera {n!r} given {names.count(n)} times: one spec per camera")
+    return specs
+
+
+def camera_transform(preset: CameraPreset) -> tuple[str, str, list[float], list[float]]:
+    """(parent, child, translation, rotation) of the camera's optical frame, for ``/tf``."""
+    return preset.parent, preset.frame_id, list(preset.translation), list(preset.rotation)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """(H, W, 3) uint8 -> JPEG bytes (Pillow; 4:2:0, as video codecs subsample too)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb, "RGB").save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) uint8; ``ValueError`` for bytes that are not an image."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if im.format != "JPEG":
+                raise ValueError(f"not a JPEG image ({im.format})")
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as e:
+        raise ValueError(f"not a decodable image ({type(e).__name__})") from None
+
+
+class CameraRig:
+    """A visual copy of the world, posed from joint angles, that renders the given cameras.
+
+    Owns a PyBullet DIRECT client (made in the constructor: use the rig from one thread). ``render(q)``
+    returns an (H, W, 3) uint8 image per camera, deterministic for the same ``q``."""
+
+    def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None):
+        import pybullet as pb
+        import pybullet_data
+
+        from sim.world.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPENING, URDF
+        from sim.world.scene import TABLE_CENTER, TABLE_HALF_EXTENTS
+
+        self.cameras = list(cameras)
+        self._pb = pb
+        self.client = c = pb.connect(pb.DIRECT)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        box = lambda half, rgba: pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba,  # noqa: E731
+                                                      physicsClientId=c)
+        # visual bodies only (mass 0, no collision shape): nothing here simulates
+        pb.createMultiBody(0.0, -1, box(TABLE_HALF_EXTENTS, [0.62, 0.5, 0.38, 1.0]), basePosition=TABLE_CENTER,
+                           physicsClientId=c)
+        pb.createMultiBody(0.0, -1, box((3.0, 3.0, 0.01), [0.42, 0.44, 0.48, 1.0]), basePosition=(0.0, 0.0, -0.76),
+                           physicsClientId=c)
+        if target is not None:
+            sphere = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.15, 0.15, 1.0],
+                                          physicsClientId=c)
+            pb.createMultiBody(0.0, -1, sphere, basePosition=[float(v) for v in target], physicsClientId=c)
+        # the collision meshes, drawn: the visual ones cost TinyRenderer ~30 ms a frame more (their triangles)
+        self.body = pb.loadURDF(URDF, [0.0, 0.0, 0.0], useFixedBase=True, flags=pb.URDF_IGNORE_VISUAL_SHAPES,
+                                physicsClientId=c)
+        self._arm, self._fingers, self._opening = ARM_JOINTS, FINGER_JOINTS, FINGER_OPENING
+        links = {pb.getJointInfo(self.body, j, physicsClientId=c)[12].decode(): j
+                 for j in range(pb.getNumJoints(self.body, physicsClientId=c))}
+        self._link_of = {}
+        for cam in self.cameras:
+            parent = cam.preset.parent
+            if parent != "world" and parent not in links:
+                raise CameraSpecError(f"camera {cam.name}: the Panda has no link {parent!r}")
+            self._link_of[cam.name] = links.get(parent)
+        self._proj = {cam.name: pb.computeProjectionMatrixFOV(cam.preset.fov_y_deg, cam.width / cam.height,
+                                                              cam.preset.near, cam.preset.far)
+                      for cam in self.cameras}
+
+    def pose_joints(self, q: Sequence[float]) -> None:
+        pb, c = self._pb, self.client
+        if len(q) != len(self._arm):
+            raise ValueError(f"expected {len(self._arm)} joint angles, got {len(q)}")
+        for j, v in zip(self._arm, q):
+            pb.resetJointState(self.body, j, float(v), physicsClientId=c)
+        for j in self._fingers:
+            pb.resetJointState(self.body, j, self._opening, physicsClientId=c)
+
+    def camera_pose(self, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation matrix (3, 3) of the camera's optical frame, as posed now."""
+        pb, p = self._pb, cam.preset
+        link = self._link_of[cam.name]
+        if link is None:
+            return np.asarray(p.translation, dtype=float), quat_matrix(p.rotation)
+        s = pb.getLinkState(self.body, link, computeForwardKinematics=1, physicsClientId=self.client)
+        pos, orn = pb.multiplyTransforms(s[4], s[5], p.translation, p.rotation)
+        return np.asarray(pos, dtype=float), quat_matrix(orn)
+
+    def render_one(self, cam: CameraSpec) -> np.ndarray:
+        """(H, W, 3) uint8 of camera ``cam`` for the joints posed last."""
+        pb = self._pb
+        eye, rot = self.camera_pose(cam)
+        view = pb.computeViewMatrix(eye.tolist(), (eye + rot[:, 2]).tolist(), (-rot[:, 1]).tolist())
+        w, h, rgba = pb.getCameraImage(cam.width, cam.height, view, self._proj[cam.name],
+                                       renderer=pb.ER_TINY_RENDERER, shadow=0,
+                                       flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)[:3]
+        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    def render(self, q: Sequence[float], names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Pose the arm at ``q`` (7 joint angles) and render the cameras ``names`` (default: all)."""
+        self.pose_joints(q)
+        return {cam.name: self.render_one(cam) for cam in self.cameras if names is None or cam.name in names}
+
+    def close(self) -> None:
+        if self.client >= 0:
+            self._pb.disconnect(physicsClientId=self.client)
+            self.client = -1
+
+    def __enter__(self) -> "CameraRig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def project(cam: CameraSpec, eye: np.ndarray, rot: np.ndarray, point: Sequence[float]) -> tuple[float, float] | None:
+    """Pixel (u, v) of world ``point`` in camera ``cam`` at pose (eye, rot), None behind the camera."""
+    X, Y, Z = rot.T @ (np.asarray(point, dtype=float) - eye)
+    if Z <= 0:
+        return None
+    fx, fy, cx, cy = cam.intrinsics()
+    return fx * X / Z + cx, fy * Y / Z + cy
+
+
+# ---------------------------------------------------------------- the camera process
+def render_payloads(rig: CameraRig, cam: CameraSpec, t: float, rgb: np.ndarray) -> tuple[bytes, bytes, int]:
+    """(image payload, calibration payload, JPEG bytes) of one rendered frame, as published."""
+    import json
+
+    from sim.bus.messages import camera_calibration, compressed_image
+
+    jpeg = encode_jpeg(rgb)
+    fx, fy, cx, cy = cam.intrinsics()
+    calib = camera_calibration(t, cam.frame_id, cam.width, cam.height, fx, fy, cx, cy)
+    return (compressed_image(t, cam.frame_id, jpeg), json.dumps(calib, separators=(",", ":")).encode(),
+            len(jpeg))
+
+
+def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, nice: int = 10) -> None:
+    """The camera process's main: build a :class:`CameraRig`, then answer render requests until the
+    pipe closes (the parent died or said ``None``).
+
+    Request ``(req_id, t, q, names)`` -> reply ``(req_id, [(name, t, image, calibration, jpeg_bytes)],
+    cpu_s)``; the first message sent is ``("ready", None, [], 0.0)``, or ``("error", text, [], 0.0)``.
+    The process lowers its own priority (``nice``): the robot's tick, in another process, comes first.
+    SIGINT is ignored (a terminal's Ctrl-C reaches the whole process group; the parent decides)."""
+    import os
+    import signal
+    import time
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        os.nice(nice)
+    except OSError:
+        pass
+    try:
+        rig = CameraRig(cameras, target)
+    except Exception as e:  # told to the parent, which fails loudly with it
+        conn.send(("error", f"{type(e).__name__}: {e}", [], 0.0))
+        return
+    by_name = {c.name: c for c in cameras}
+    conn.send(("ready", None, [], 0.0))
+    with rig:
+        while True:
+            try:
+                req = conn.recv()
+            except (EOFError, OSError):
+                return
+            if req is None:
+                return
+            req_id, t, q, names = req
+            cpu0 = time.process_time()
+            rig.pose_joints(q)
+            out = []
+            for name in names:
+                cam = by_name[name]
+                out.append((name, t, *render_payloads(rig, cam, t, rig.render_one(cam))))
+            try:
+                conn.send((req_id, out, time.process_time() - cpu0))
+            except (BrokenPipeError, OSError):
+                return
