@@ -102,14 +102,27 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("-o", "--out", type=Path, required=True)
 
     e = sub.add_parser("export", help="complete episodes as demonstrations (.npz that learn fit reads), "
-                                      "or the whole recording as a ROS 2 bag (--format ros2)")
+                                      "the whole recording as a ROS 2 bag (--format ros2), or a LeRobot dataset "
+                                      "(--format lerobot)")
     e.add_argument("file", type=Path)
-    e.add_argument("-o", "--out", type=Path, required=True, help="the .npz file, or the new bag directory")
-    e.add_argument("--format", choices=("npz", "ros2"), default="npz",
+    e.add_argument("-o", "--out", type=Path, required=True,
+                   help="the .npz file, or the new bag or dataset directory")
+    e.add_argument("--format", choices=("npz", "ros2", "lerobot"), default="npz",
                    help="npz: demonstrations in the task frame (default); ros2: a rosbag2 directory (MCAP, CDR) "
-                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove")
+                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove; lerobot: a "
+                        "LeRobot dataset (v3.0: parquet frames, MP4 per camera) for LeRobot's training scripts")
     e.add_argument("--include-aborted", action="store_true",
                    help="also export aborted episodes (e.g. the one a killed recording ended in)")
+    lr = e.add_argument_group("--format lerobot")
+    lr.add_argument("--fps", type=int, default=30, help="frames per second of the dataset (default %(default)s)")
+    lr.add_argument("--task", default=None, metavar="TEXT",
+                    help="the task string of every episode (default: the recording's task name)")
+    lr.add_argument("--action", choices=("auto", "command", "measured"), default="auto",
+                    help="action = the commanded end-effector twist (command) or the arm's measured one "
+                         "(measured); auto: command when the recording holds commands (default)")
+    lr.add_argument("--vcodec", choices=("av1", "h264"), default="av1",
+                    help="video codec (default av1, what LeRobot writes)")
+    lr.add_argument("--overwrite", action="store_true", help="replace the dataset directory if it exists")
     return p
 
 
@@ -232,6 +245,17 @@ def _repair(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    if args.format == "lerobot":
+        from collect.lerobot import export_lerobot
+        res = export_lerobot(args.file, args.out, fps=args.fps, task=args.task, include_aborted=args.include_aborted,
+                             action=args.action, vcodec=args.vcodec, overwrite=args.overwrite,
+                             progress=lambda line: print(f"export: {line}", file=sys.stderr, flush=True))
+        for line in res.notes:
+            print(f"note: {line}", file=sys.stderr)
+        if res.skipped:
+            print(f"note: {args.file}: skipped {'; '.join(res.skipped)}", file=sys.stderr)
+        print(res.summary())
+        return 0
     if args.format == "ros2":
         from collect.ros2bag import export_ros2
         print(export_ros2(args.file, args.out).summary())

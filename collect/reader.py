@@ -19,6 +19,7 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -87,8 +88,11 @@ class Scan:
         return max(m.log_time for m in self.messages) * 1e-9 if self.messages else None
 
 
-def scan_file(path: str | Path) -> Scan:
-    """Scan ``path``; raises :class:`RecordingError` only when it is not an MCAP file at all."""
+def scan_file(path: str | Path, drop_data: Callable[[str], bool] | None = None) -> Scan:
+    """Scan ``path``; raises :class:`RecordingError` only when it is not an MCAP file at all.
+
+    ``drop_data(topic)``: messages of those topics keep their times but not their payload (camera
+    images: a reader that needs them reads them from the file, episode by episode)."""
     path = Path(path)
     try:
         f = open(path, "rb")
@@ -135,6 +139,9 @@ def scan_file(path: str | Path) -> Scan:
                     if r.channel_id not in scan.channels:
                         scan.problem = f"message at byte {offset} on unknown channel {r.channel_id}"
                         return scan
+                    if drop_data is not None and drop_data(scan.channels[r.channel_id].topic):
+                        r = Message(channel_id=r.channel_id, log_time=r.log_time, data=b"",
+                                    publish_time=r.publish_time, sequence=r.sequence)
                     scan.messages.append(r)
                 elif isinstance(r, Metadata):
                     scan.metadata.append(r)
@@ -234,9 +241,14 @@ class Recording:
         return [e for e in self.episodes if e.complete]
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path, drop_data: Callable[[str], bool] | None = None) -> Recording:
     """Read a complete recording of ours; any problem raises a one-line :class:`RecordingError`."""
-    scan = scan_file(path)
+    return recording_from_scan(complete_scan(path, drop_data))
+
+
+def complete_scan(path: str | Path, drop_data: Callable[[str], bool] | None = None) -> Scan:
+    """The scan of a complete file (:func:`scan_file`), else the one-line error saying what survives."""
+    scan = scan_file(path, drop_data)
     where = str(scan.path)
     if not scan.complete:
         t = scan.last_time
@@ -244,7 +256,7 @@ def read_recording(path: str | Path) -> Recording:
                    else "no complete message survives")
         raise RecordingError(f"{where}: truncated or corrupt MCAP ({scan.problem}); {salvage}; "
                              f"salvage with: collect repair {where} -o FIXED.mcap")
-    return recording_from_scan(scan)
+    return scan
 
 
 def recording_from_scan(scan: Scan) -> Recording:

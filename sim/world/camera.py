@@ -37,6 +37,7 @@ from typing import Sequence
 import numpy as np
 
 MAX_PIXELS = 1920 * 1080          # per image: the software renderer's time grows with it
+MIN_WIDTH, MIN_HEIGHT = 64, 48    # SVT-AV1 (LeRobot's codec) crashed its process on 16x16 frames; 64x48 encodes
 MAX_CAMERA_RATE = 60.0            # Hz
 JPEG_QUALITY = 90
 CAMERA_FRAME_SUFFIX = "_camera"   # optical frame of camera NAME: NAME_camera
@@ -140,6 +141,12 @@ class CameraSpec:
         return f"{self.name}:{self.width}x{self.height}@{self.rate:g}"
 
 
+def size_ok(width: int, height: int) -> bool:
+    """An image size the renderer and the video encoders take: even, at least 64x48, at most MAX_PIXELS."""
+    return (width >= MIN_WIDTH and height >= MIN_HEIGHT and width * height <= MAX_PIXELS
+            and width % 2 == 0 and height % 2 == 0)
+
+
 _SPEC = re.compile(r"^([a-z][a-z0-9_]*):(\d{1,5})x(\d{1,5})@([0-9]*\.?[0-9]+)$")
 
 
@@ -152,9 +159,9 @@ def parse_camera_spec(text: str) -> CameraSpec:
     name, w, h, hz = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
     if name not in PRESETS:
         raise CameraSpecError(f"camera {text!r}: no preset {name!r} (presets: {', '.join(PRESETS)})")
-    if w < 16 or h < 16 or w * h > MAX_PIXELS or w % 2 or h % 2:
-        raise CameraSpecError(f"camera {text!r}: {w}x{h} must be even sizes of at least 16x16 and at most "
-                              f"{MAX_PIXELS} pixels (video needs even sizes)")
+    if not size_ok(w, h):
+        raise CameraSpecError(f"camera {text!r}: {w}x{h} must be even sizes of at least {MIN_WIDTH}x{MIN_HEIGHT} "
+                              f"and at most {MAX_PIXELS} pixels (what the video encoders take)")
     if not 0 < hz <= MAX_CAMERA_RATE:
         raise CameraSpecError(f"camera {text!r}: rate {hz:g} Hz must be in (0, {MAX_CAMERA_RATE:g}]")
     return CameraSpec(name, w, h, hz)
