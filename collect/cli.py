@@ -123,6 +123,18 @@ def build_parser() -> argparse.ArgumentParser:
     lr.add_argument("--vcodec", choices=("av1", "h264"), default="av1",
                     help="video codec (default av1, what LeRobot writes)")
     lr.add_argument("--overwrite", action="store_true", help="replace the dataset directory if it exists")
+    rp2 = sub.add_parser("replay", help="send an episode's recorded commands to a robot again and compare the paths",
+                         description="Replays an episode's recorded commands (kinesthetic recordings: the measured "
+                         "twist) through the robot's command path and limits, on a robot started here at the "
+                         "episode's start, or on a running one (--attach, driven to the start first); prints the "
+                         "replayed vs recorded end-effector path distance.")
+    rp2.add_argument("file", type=Path)
+    rp2.add_argument("--episode", type=int, default=None, help="episode index (default: the first complete one)")
+    rp2.add_argument("--speed", type=float, default=1.0, help="time scale: 2 = twice as fast (default 1)")
+    rp2.add_argument("--attach", action="store_true", help="replay on a robot already running (sim run)")
+    rp2.add_argument("-o", "--out", type=Path, default=None, help="also record the replay to this .mcap")
+    rp2.add_argument("--robot", default=None, help="key prefix (default: the recording's robot)")
+    add_zenoh_arguments(rp2)
     return p
 
 
@@ -136,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("record", "teleop"):
             _refuse_to_replace(args.out, args.overwrite)
         return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
-                "export": _export}[args.command](args)
+                "export": _export, "replay": _replay}[args.command](args)
     except (RecordingError, ValueError, OSError, CameraError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
@@ -241,6 +253,26 @@ def _info(args: argparse.Namespace) -> int:
 def _repair(args: argparse.Namespace) -> int:
     from collect.repair import repair
     print(repair(args.file, args.out).summary())
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import logging
+
+    from collect.replay import replay
+    from sim.bus.transport import TransportError, options_from_args
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
+    try:
+        summary = replay(args.file, args.episode, args.speed, attach=args.attach, record=args.out,
+                         zenoh_options=options_from_args(args), robot=args.robot)
+    except TransportError as e:
+        raise RecordingError(str(e)) from None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    print(summary.describe())
     return 0
 
 

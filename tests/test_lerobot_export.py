@@ -16,11 +16,8 @@ from __future__ import annotations
 import base64
 import io
 import json
-import queue
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +26,7 @@ from mcap.reader import make_reader
 from PIL import Image
 
 from lerobot_env import lerobot_python
+from recordings import teleop_recording
 
 HERE = Path(__file__).parent
 FPS_KINESTHETIC, FPS_TELEOP = 10, 15
@@ -103,40 +101,6 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------- recordings and exports
-def _teleop_recording(out: Path) -> None:
-    """Three episodes of a robot driven by velocity commands (a joystick at ~100 Hz), two live cameras."""
-    from collect.teleop import record_teleop
-    from sim.bus.messages import EpisodeEvent, Keys, VelocityCommand
-    from sim.bus.transport import ZenohOptions, free_port, open_session
-    from sim.world.camera import parse_camera_specs
-
-    keys, port = Keys("lr"), free_port()
-    result = {}
-    rec = threading.Thread(target=lambda: result.update(s=record_teleop(
-        out, 3, 100.0, 0, False, ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"]), robot=keys.robot, task="reach",
-        cameras=parse_camera_specs(["scene:128x96@10", "wrist:96x64@8"]))))
-    rec.start()
-    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
-        images = queue.SimpleQueue()
-        sub = s.declare_subscriber(keys.camera_image("wrist"), lambda smp: images.put(1))
-        images.get(timeout=90)                          # robot and cameras are up
-        cmd = s.declare_publisher(keys.cmd_ee_velocity)
-        for i, v in enumerate(([0.06, 0.0, 0.0], [0.0, -0.06, 0.03], [-0.05, 0.04, 0.0])):
-            s.put(keys.episode, EpisodeEvent(t=0.0, episode=i, event="start", task="reach").encode())
-            time.sleep(0.2)                              # holding still first: zero actions
-            t_end = time.monotonic() + 0.8
-            while time.monotonic() < t_end:
-                cmd.put(VelocityCommand(t=0.0, seq=0, linear=v, source="joystick").encode())
-                time.sleep(0.01)
-            time.sleep(0.3)
-            s.put(keys.episode, EpisodeEvent(t=0.0, episode=i, event="end").encode())
-            time.sleep(0.2)
-        rec.join(60)
-        sub.undeclare()
-        cmd.undeclare()
-    assert not rec.is_alive() and result["s"].episodes_complete == 3
-
-
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """{name: (recording, dataset dir, robot, fps, action)} and the loader's report on every dataset."""
@@ -149,7 +113,7 @@ def exported(tmp_path_factory):
     kin, tel, bare = tmp / "kinesthetic.mcap", tmp / "teleop.mcap", tmp / "bare.mcap"
     record("reach", 3, kin, seed=1, progress=False, cameras=parse_camera_specs(["scene:128x96@10", "wrist:96x64@10"]))
     record("lasa:Sshape", 3, bare, seed=2, progress=False)
-    _teleop_recording(tel)
+    teleop_recording(tel, "lr", ["scene:128x96@10", "wrist:96x64@8"])
     sets = {"kinesthetic": (kin, tmp / "ds_kinesthetic", "panda", FPS_KINESTHETIC, "measured"),
             "teleop": (tel, tmp / "ds_teleop", "lr", FPS_TELEOP, "command"),
             "bare": (bare, tmp / "ds_bare", "panda", 30, "measured")}

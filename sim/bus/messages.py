@@ -413,7 +413,8 @@ class RobotState(Message):
 
 KEYBOARD_SOURCE = "keyboard"                  # command sources of the teleoperation faces (a person)
 FOXGLOVE_TELEOP_SOURCE = "foxglove/teleop"
-TELEOP_SOURCES = (KEYBOARD_SOURCE, FOXGLOVE_TELEOP_SOURCE)
+REPLAY_SOURCE = "replay"                      # collect replay: a person's recorded commands, gaps included
+TELEOP_SOURCES = (KEYBOARD_SOURCE, FOXGLOVE_TELEOP_SOURCE, REPLAY_SOURCE)
 
 
 @dataclass
