@@ -14,6 +14,7 @@ unless asked). Channels, for robot ``panda``:
     /panda/wrench/external lfd.WrenchStamped        the push force as numbers
     /panda/policy/info    lfd.PolicyInfo            the policy's info (when one answers), once a second
     /panda/teleop/stats   lfd.FaceStats             what clients sent, what was dropped and why
+    /panda/camera/NAME/image, .../calibration       the cameras, when any publishes (sim.faces.camera_view)
     /log                  foxglove.Log              the process's warnings and the face's own events
 
 all at ``rate`` Hz (default 30; info and stats at 1 Hz), each message's log time being the wall-clock
@@ -265,6 +266,8 @@ class LiveView:
         self.ch_wrench = json_channel(topic(k.wrench_external), WrenchStamped.SCHEMA_NAME)
         self.ch_info = json_channel(topic(k.policy_info), "lfd.PolicyInfo")
         self.ch_stats = json_channel(f"/{k.robot}/teleop/stats", "lfd.FaceStats")
+        from sim.faces.camera_view import CameraChannels
+        self._cameras = CameraChannels(session, k, self.ctx, self.ch_tf, self.drops)   # images, if any camera sends
         self.client_topics = {CMD_VEL_TOPIC: self._on_twist, topic(k.episode_control): self._on_episode,
                               f"/{k.robot}/push": self._on_push}
 
@@ -365,6 +368,7 @@ class LiveView:
                     self._log_stats()
                     last_stats = now
                 self._drain_log()
+                self._cameras.publish()
                 if item is None or item[1].seq == last_seq:
                     continue
                 wall_ns, state, push = item
@@ -578,6 +582,7 @@ class LiveView:
         for t in self._threads:
             t.join(5)
         logging.getLogger().removeHandler(self._tap)
+        self._cameras.close()
         for sub in self._followers:
             try:
                 sub.undeclare()
