@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
 
-.PHONY: install test bench chaos demo clean
+.PHONY: install test bench chaos demo clean lerobot-env
 
 install: $(STAMP)
 
@@ -22,6 +22,11 @@ $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e ".[test,bench]"
 	touch $(BENCH_STAMP)
 
+# LeRobot 0.7.1 in a Python 3.12 venv of its own (.venv-lerobot, ~5.5 GB): the loader the LeRobot export is
+# proven with. `make test` makes it too (tests/test_lerobot_export.py); this target only does it ahead.
+lerobot-env: $(STAMP)
+	$(PY) tests/lerobot_env.py
+
 bench: $(BENCH_STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m bench.run
 
@@ -32,4 +37,4 @@ demo: $(STAMP)
 	$(PY) -m serve.demo --out out
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) .venv-lerobot out

@@ -74,6 +74,7 @@ SUITES: list[Suite] = [
     Suite("collect: recording", "collect.bench", "run", ("collect.md",)),
     Suite("serve: closed loop", "serve.bench", "run", ("serve.md",)),
     Suite("foxglove: live view at 1 kHz", "bench.foxglove", "run", ("foxglove.md",)),
+    Suite("cameras: two cameras at 1 kHz", "bench.cameras", "run", ("cameras.md",)),
 ]
 
 

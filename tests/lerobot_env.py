@@ -1,6 +1,7 @@
 """The LeRobot virtualenv the export is proven with: ``.venv-lerobot`` at the repository root.
 
-LeRobot 0.7.1 needs Python >= 3.12 and pins its own torch, so it cannot live in our ``.venv``; it gets a
+LeRobot 0.7.1 (with its ``dataset`` and ``training`` extras: the loader and ``lerobot-train``) needs
+Python >= 3.12 and pins its own torch, so it cannot live in our ``.venv``; it gets a
 virtualenv of its own, made from pyenv's Python 3.12 and guarded by a stamp holding the requirements it
 was made with (a changed pin rebuilds it; an unchanged one costs nothing). PyPI's torch 2.13.0 for 3.12 is
 the CUDA build: ~5.5 GB in the venv, it runs on the CPU. A machine without that Python fails loudly,
@@ -21,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 VENV = Path(os.environ.get("LEROBOT_VENV", ROOT / ".venv-lerobot"))   # override: a measurement elsewhere
 PYTHON312 = os.environ.get("LEROBOT_BASE_PYTHON", "/root/.pyenv/versions/3.12.1/bin/python")
-REQUIREMENTS = ["torch==2.13.0", "lerobot[dataset]==0.7.1", "torchvision==0.28.0"]
+REQUIREMENTS = ["torch==2.13.0", "lerobot[dataset,training]==0.7.1", "torchvision==0.28.0"]   # training: lerobot-train
 STAMP = VENV / ".lfd-stamp"
 
 

@@ -306,3 +306,26 @@ def test_a_bad_camera_spec_is_a_one_line_error(argv, tmp_path):
     line = _one_line_error(r)
     assert "camera 'cam:0x0@-1': expected NAME:WIDTHxHEIGHT@HZ" in line
     assert not list(tmp_path.iterdir())                 # nothing written
+
+
+def test_lerobot_train_takes_steps_on_an_exported_dataset(exported, tmp_path):
+    """LeRobot's own training script (``lerobot-train``, ACT, on the CPU: a small one, two steps) trains on
+    the kinesthetic dataset with its two cameras and writes a checkpoint: the format is what training reads."""
+    import os
+
+    sets, _, _ = exported
+    root = sets["kinesthetic"][1]
+    train = Path(lerobot_python()).parent / "lerobot-train"
+    out = tmp_path / "train"
+    r = subprocess.run([str(train), f"--dataset.repo_id=local/{root.name}", f"--dataset.root={root}",
+                        "--policy.type=act", f"--output_dir={out}", "--job_name=act_ci", "--policy.device=cpu",
+                        "--policy.push_to_hub=false", "--trackio.enable=false", "--steps=2", "--batch_size=2",
+                        "--num_workers=0", "--log_freq=1", "--save_freq=2", "--policy.pretrained_backbone_weights=null",
+                        "--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+                        "--policy.n_decoder_layers=1", "--policy.chunk_size=5", "--policy.n_action_steps=5"],
+                       capture_output=True, text=True, timeout=900, env=dict(os.environ, HF_HUB_OFFLINE="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    losses = [float(w.split(":")[1]) for line in (r.stdout + r.stderr).splitlines() if " step:" in line
+              for w in line.split() if w.startswith("loss:")]
+    assert len(losses) == 2 and all(np.isfinite(losses)), losses
+    assert (out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").exists()
