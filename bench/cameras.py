@@ -99,6 +99,7 @@ class _CpuSampler:
 
 
 def _part(model: Path, cameras: tuple[str, ...], s: Settings, tmp: Path, k: int) -> dict:
+    from bench.foxglove import loop_figures
     from serve.bench import python_process, sim_stats
     from serve.policy import wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
@@ -123,17 +124,10 @@ def _part(model: Path, cameras: tuple[str, ...], s: Settings, tmp: Path, k: int)
         policy.wait(timeout=30)
     stats = sim_stats(sim, err)
     d = read_tick_log(log)
-    k0 = int(s.warmup * 1000)
-    wall, lat = d["wall"][k0:], d["latency"][k0:]
-    late = ~(wall + lat <= np.append(wall[1:], np.inf))
-    offset = wall - (wall[0] + 1e-3 * np.arange(wall.size))
-    n = offset.size // 1000 * 1000
-    behind = (offset[:n].reshape(-1, 1000) - offset[:n].reshape(-1, 1000).min(axis=1, keepdims=True)).ravel()
-    t0, t1 = float(wall[0]), float(wall[-1])           # perf_counter = CLOCK_MONOTONIC: our sampler's clock
-    t1 = min(t1, float(rows[-1, 0]))
-    return {"cameras": list(cameras), "ticks": int(wall.size), "late_share": float(np.mean(late)),
-            "node_late": stats.get("late"), "behind_1ms_share": float(np.mean(behind > 1e-3)),
-            "tick_rate_hz": float((wall.size - 1) / (wall[-1] - wall[0])),
+    loop = loop_figures(d, int(s.warmup * 1000))
+    wall = d["wall"]
+    t0, t1 = loop["wall_start"], min(loop["wall_end"], float(rows[-1, 0]))   # perf_counter: CLOCK_MONOTONIC, ours
+    return {"cameras": list(cameras), **loop, "node_late": stats.get("late"),
             "tick_thread_cpu_percent": 100 * _CpuSampler.rate(rows, t0, t1, 1),
             "tick_thread_cpu_us_per_tick": 1e6 * _CpuSampler.rate(rows, t0, t1, 1) * (t1 - t0)
                                            / max(1, int(np.sum((wall >= t0) & (wall <= t1)))),

@@ -65,18 +65,22 @@ def _part(model: Path, view: bool, s: Settings, tmp: Path, k: int) -> dict:
         policy.send_signal(signal.SIGINT)
         policy.wait(timeout=30)
     stats = sim_stats(sim, err)
-    d = read_tick_log(log)
-    k0 = int(s.warmup * 1000)
+    return {"view": view, **loop_figures(read_tick_log(log), int(s.warmup * 1000)),
+            "overruns": stats.get("overruns", 0),
+            "cpu_percent": 100 * stats["cpu_s"] / stats["wall_s"], "channels": channels}
+
+
+def loop_figures(d: dict, k0: int) -> dict:
+    """Late ticks, ticks behind schedule and the tick rate of a tick log (``sim.ticklog``) from tick ``k0`` on."""
     wall, lat = d["wall"][k0:], d["latency"][k0:]
     late = ~(wall + lat <= np.append(wall[1:], np.inf))      # answer after the next tick began (or never)
     offset = wall - (wall[0] + 1e-3 * np.arange(wall.size))
     n = offset.size // 1000 * 1000                       # against the best slot of each second (the pacer
     behind = (offset[:n].reshape(-1, 1000) - offset[:n].reshape(-1, 1000).min(axis=1, keepdims=True)).ravel()
     #                                                      resynchronises after a stall; no drift across it)
-    return {"view": view, "ticks": int(wall.size), "late_share": float(np.mean(late)),
-            "behind_1ms_share": float(np.mean(behind > 1e-3)),
-            "tick_rate_hz": float((wall.size - 1) / (wall[-1] - wall[0])), "overruns": stats.get("overruns", 0),
-            "cpu_percent": 100 * stats["cpu_s"] / stats["wall_s"], "channels": channels}
+    return {"ticks": int(wall.size), "late_share": float(np.mean(late)), "behind_1ms_share": float(np.mean(behind > 1e-3)),
+            "tick_rate_hz": float((wall.size - 1) / (wall[-1] - wall[0])), "wall_start": float(wall[0]),
+            "wall_end": float(wall[-1])}
 
 
 async def _watch(port: int, sim: subprocess.Popen, s: Settings) -> dict:

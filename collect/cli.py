@@ -8,6 +8,7 @@ finished so far.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -219,18 +220,31 @@ def _teleop(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     _check_cameras(args.camera)
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
+    with _sigterm_interrupts(), _transport_errors(TransportError):
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
                          robot=args.robot, zenoh_options=options_from_args(args), cameras=args.camera)
-    except TransportError as e:
-        raise RecordingError(str(e)) from None
+    print(summary.describe())
+    return 0
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM becomes the Ctrl-C path (finalise the file, then exit) while the block runs."""
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
+    try:
+        yield
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    print(summary.describe())
-    return 0
+
+
+@contextlib.contextmanager
+def _transport_errors(kind):
+    try:
+        yield
+    except kind as e:          # a zenoh configuration or session problem: one line like every other
+        raise RecordingError(str(e)) from None
 
 
 def _check_cameras(cameras) -> None:
@@ -263,15 +277,9 @@ def _replay(args: argparse.Namespace) -> int:
     from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
+    with _sigterm_interrupts(), _transport_errors(TransportError):
         summary = replay(args.file, args.episode, args.speed, attach=args.attach, record=args.out,
                          zenoh_options=options_from_args(args), robot=args.robot)
-    except TransportError as e:
-        raise RecordingError(str(e)) from None
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
     print(summary.describe())
     return 0
 

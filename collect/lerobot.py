@@ -319,8 +319,7 @@ class _Writer:
             t_cmd, twist = self.commands
             action = held_commands(t_cmd, twist, grid)
         else:
-            w = self._measured_angular(e)
-            action = np.hstack([interpolate(e.t, e.ee_velocity, grid), interpolate(e.t, w, grid)])
+            action = np.hstack([interpolate(e.t, e.ee_velocity, grid), interpolate(e.t, e.ee_angular_velocity, grid)])
         action = action.astype(np.float32)
         task = self.task or (e.events[0].task if e.events and e.events[0].task else self.run.task)
         ti = self.task_index.setdefault(task, len(self.task_index))
@@ -347,18 +346,6 @@ class _Writer:
         self.all_action.append(action)
         res.episodes.append(e.index)
         res.frames += n
-
-    def _measured_angular(self, e: Episode) -> np.ndarray:
-        """The arm's measured angular velocity per state sample (Episode keeps the linear one only)."""
-        from sim.bus.messages import RobotState
-        name = topic(self.keys.state)
-        w = {}
-        for m in self.scan.messages:
-            t = m.log_time * 1e-9
-            if e.t[0] - 1e-9 <= t <= e.t[-1] + 1e-9 and self.scan.topic_of(m) == name:
-                s = RobotState.decode(m.data, name)
-                w[s.t] = s.ee_angular_velocity
-        return np.array([w.get(float(t), [0.0, 0.0, 0.0]) for t in e.t], dtype=float)
 
     def _video(self, e: Episode, name: str, grid: np.ndarray, video: "_VideoFiles", reader):
         """Encode camera ``name`` at the grid's frames; returns its episode columns and sampled frames."""

@@ -208,6 +208,7 @@ class Episode:
     wrenches: Wrenches
     events: list[EpisodeEvent]
     meta: EpisodeMetadata | None = None
+    ee_angular_velocity: np.ndarray | None = None    # (T, 3) rad/s, world
 
     @property
     def complete(self) -> bool:
@@ -371,4 +372,4 @@ def _episode(index: int, status: str, evs: list[EpisodeEvent], states: list[Robo
         joint_names=list(sel[0].joint_names) if sel else [],
         q=arr(lambda s: s.q, n), dq=arr(lambda s: s.dq, n), tau=arr(lambda s: s.tau, n),
         wrenches=wrenches.select((wrenches.t >= t0) & (wrenches.t <= t1)),
-        events=evs, meta=meta)
+        events=evs, meta=meta, ee_angular_velocity=arr(lambda s: s.ee_angular_velocity, 3))

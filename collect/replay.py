@@ -135,14 +135,7 @@ def episode_plan(path: str | Path, episode: int | None) -> tuple[object, object,
         order = np.argsort(ts, kind="stable")
         return rec, ep, np.asarray(ts)[order], np.asarray(tw).reshape(-1, 6)[order], "commands"
     # kinesthetic: the demonstrated motion itself, as the twist to command at each state sample
-    name = topic(keys.state)
-    w = {}
-    for m in scan.messages:
-        if scan.topic_of(m) == name and t0 - 1e-9 <= m.log_time * 1e-9 <= t1 + 1e-9:
-            s = RobotState.decode(m.data, name)
-            w[s.t] = s.ee_angular_velocity
-    twist = np.hstack([ep.ee_velocity, np.array([w.get(float(t), [0.0] * 3) for t in ep.t])])
-    return rec, ep, ep.t - t0, twist, "measured twist"
+    return rec, ep, ep.t - t0, np.hstack([ep.ee_velocity, ep.ee_angular_velocity]), "measured twist"
 
 
 def replay(path: str | Path, episode: int | None = None, speed: float = 1.0, *, attach: bool = False,

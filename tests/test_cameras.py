@@ -243,3 +243,30 @@ def test_recorded_images_and_calibrations_validate_under_foxglove_schemas_with_f
     assert counts["/panda/camera/wrist/image"] > 5
     assert camera_frames == {"scene_camera", "wrist_camera"}
     assert summary.statistics.message_count == sum(validate_recording(out).values())   # every channel, ours too
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_sim_run_with_cameras_stops_within_two_seconds_and_its_camera_process_with_it(sig):
+    import re
+    import signal as signals
+
+    from sim.bus.messages import Keys
+    from sim.bus.transport import ZenohOptions, open_session
+
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--listen", f"tcp/127.0.0.1:{port}",
+                             "--camera", "scene:64x48@10", "--camera", "wrist:64x48@10"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        sub = s.declare_subscriber(Keys().camera_image("wrist"), lambda smp: got.put(1))
+        got.get(timeout=90)
+        sub.undeclare()
+    t0 = time.monotonic()
+    proc.send_signal(getattr(signals, sig))
+    _, err = proc.communicate(timeout=30)
+    took = time.monotonic() - t0
+    assert proc.returncode == 0 and took < 2.0, (took, err[-1500:])
+    child = int(re.search(r"rendering in process (\d+)", err).group(1))
+    time.sleep(0.5)
+    assert not os.path.exists(f"/proc/{child}") or "zombie" in open(f"/proc/{child}/status").read().lower()

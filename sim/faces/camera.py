@@ -262,7 +262,8 @@ class CameraFace:
 
     def _revive(self) -> None:
         """After the scheduler died (e.g. the camera process did): a fresh camera process."""
-        self.renderer.restart()
+        if not self._stop.is_set():
+            self.renderer.restart()
 
     def _die(self, reason: str) -> None:
         self.fatal = f"cameras: {reason}"
@@ -277,7 +278,7 @@ class CameraFace:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(REPLY_TIMEOUT + 2)
+        self._thread.join(2.0)          # it polls the pipe in 0.1 s steps; a restart under way is not waited for
         for sub in self._followers:
             try:
                 sub.undeclare()

@@ -36,8 +36,9 @@ class CameraChannels:
         self.images = 0
 
         def keep(sample) -> None:
-            if len(sample.payload) <= MAX_IMAGE_BYTES:
-                self._newest[str(sample.key_expr)] = sample
+            key = str(sample.key_expr)
+            if len(sample.payload) <= MAX_IMAGE_BYTES and (key in self._newest or len(self._newest) < 4 * MAX_CAMERAS):
+                self._newest[key] = sample
         self._sub = session.declare_subscriber(keys.cameras, keep)
 
     def _channels_of(self, name: str):

@@ -324,12 +324,14 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, n
     Request ``(req_id, t, q, names)`` -> reply ``(req_id, [(name, t, image, calibration, jpeg_bytes)],
     cpu_s)``; the first message sent is ``("ready", None, [], 0.0)``, or ``("error", text, [], 0.0)``.
     The process lowers its own priority (``nice``): the robot's tick, in another process, comes first.
-    SIGINT is ignored (a terminal's Ctrl-C reaches the whole process group; the parent decides)."""
+    SIGINT and SIGTERM are ignored (a terminal's Ctrl-C, or a kill of the process group, reaches it too:
+    the parent decides, by closing the pipe; if the parent dies the pipe closes and so does this)."""
     import os
     import signal
     import time
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         os.nice(nice)
     except OSError:
