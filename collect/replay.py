@@ -64,12 +64,14 @@ class ReplaySummary:
     path_mean_m: float             # distance of each replayed point to the recorded path
     path_max_m: float
     final_m: float                 # recorded final position to where the replay settled
+    start_m: float = 0.0           # recorded first position to the replay's first
     above_limit: int = 0           # twists sent faster than the robot's default speed limit (it bounds them)
     out: Path | None = None
 
     def describe(self) -> str:
         mm = lambda v: f"{1e3 * v:.1f} mm"  # noqa: E731
-        return (f"{self.path}: replayed episode {self.episode} ({self.duration_s:.2f} s, {self.commands} "
+        return (f"{self.path}: replayed episode {self.episode} from {mm(self.start_m)} off its start "
+                f"({self.duration_s:.2f} s, {self.commands} "
                 f"{'recorded commands' if self.source == 'commands' else 'measured twists (no commands recorded)'}"
                 f", speed {self.speed:g}x): end-effector path vs recorded: mean {mm(self.mean_m)}, max "
                 f"{mm(self.max_m)} time-aligned; to the recorded path mean {mm(self.path_mean_m)}, max "
@@ -201,6 +203,7 @@ def replay(path: str | Path, episode: int | None = None, speed: float = 1.0, *, 
                          duration_s=float(t_rec[-1]), speed=speed, mean_m=float(aligned.mean()),
                          max_m=float(aligned.max()), path_mean_m=float(to_path.mean()), path_max_m=float(to_path.max()),
                          final_m=float(np.linalg.norm(settled - x_rec[-1])),
+                         start_m=float(np.linalg.norm(x_rep[0] - x_rec[0])),
                          above_limit=int(np.sum(np.linalg.norm(twist[:, :3] * speed, axis=1) > VelocityLimits.max_speed)),
                          out=Path(record) if record is not None else None)
 

@@ -252,13 +252,6 @@ def _run_metadata(task: str | None, every: int, seed: int, robot: str, extra: di
                        rate=NOMINAL_RATE / every, seed=seed, source="teleop", robot=robot, extra=extra)
 
 
-def _task_target(task: str | None) -> list[float] | None:
-    if task is None:
-        return None
-    from sim.world.tasks import get_task
-    return get_task(task).target.tolist()
-
-
 def _every(rate: float) -> int:
     every = NOMINAL_RATE / rate if rate > 0 else 0.5
     if abs(every - round(every)) > 1e-9 or every < 1:
@@ -295,7 +288,8 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
                                                    "controls": keys.episode_control, "pushes": pushes,
                                                    "robot": "attached" if attach else "own",
                                                    # without a task the goal is where the episodes end
-                                                   "target_declared": task is not None})
+                                                   "target_declared": task is not None,
+                                                   "cameras": [str(c) for c in cameras]})
     interrupted = False
     kb_state = {"keys": 0, "unknown": 0}
     from collect.teleop_recorder import TeleopRecorder
@@ -312,8 +306,9 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             try:
                 if cameras:
                     from sim.faces.camera import CameraFace
+                    from sim.world.camera import task_target
 
-                    camera = CameraFace(session, keys, cameras, _task_target(task), stop)
+                    camera = CameraFace(session, keys, cameras, task_target(task), stop)
                 if foxglove is not None:
                     from sim.faces.foxglove import FoxgloveSettings, LiveView, policy_info_query, task_overlay
 

@@ -33,14 +33,6 @@ def _position(text: str) -> tuple[float, float, float]:
     return x, y, z
 
 
-def _task_target(task: str | None) -> list[float] | None:
-    """The task's target (drawn in the camera images), None without a task."""
-    if task is None:
-        return None
-    from sim.world.tasks import get_task
-    return get_task(task).target.tolist()
-
-
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):   # one line, not the whole usage (--help shows it)
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
@@ -152,11 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     faces = [] if ros is None else [robot_ros_face(ros)]
     if args.camera:
         from sim.faces.camera import camera_face, check_unique
-        from sim.world.camera import CameraSpecError
+        from sim.world.camera import CameraSpecError, task_target
 
         try:
             check_unique(args.camera)
-            target = _task_target(args.task)
+            target = task_target(args.task)
         except (CameraSpecError, ValueError) as e:
             print(f"sim: error: {first_line(e)}", file=sys.stderr)
             return 2

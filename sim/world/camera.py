@@ -177,6 +177,14 @@ def parse_camera_specs(texts: Sequence[str]) -> list[CameraSpec]:
     return specs
 
 
+def task_target(task: str | None) -> list[float] | None:
+    """The target a task's cameras show (a red sphere), None without a task; ValueError for an unknown task."""
+    if task is None:
+        return None
+    from sim.world.tasks import get_task
+    return get_task(task).target.tolist()
+
+
 def camera_transform(preset: CameraPreset) -> tuple[str, str, list[float], list[float]]:
     """(parent, child, translation, rotation) of the camera's optical frame, for ``/tf``."""
     return preset.parent, preset.frame_id, list(preset.translation), list(preset.rotation)
