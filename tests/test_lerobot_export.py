@@ -39,10 +39,16 @@ def _messages(path: Path, topic: str) -> list[tuple[float, dict]]:
         return [(m.log_time * 1e-9, json.loads(m.data)) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
 
 
+def _stamp(d: dict) -> float:
+    return d["timestamp"]["sec"] + d["timestamp"]["nsec"] * 1e-9
+
+
 def _episodes(path: Path) -> list[tuple[float, float, str]]:
-    """(start, end, task) of the complete episodes, from the /episodes events."""
+    """(start, end, task) of the complete episodes, from the /episodes events (their own stamps, the states'
+    clock: a state stamped at the end event's instant belongs to the episode)."""
     out, open_ = [], None
-    for t, ev in _messages(path, "/episodes"):
+    for _, ev in _messages(path, "/episodes"):
+        t = _stamp(ev)
         if ev["event"] == "start":
             open_ = (t, ev["task"])
         elif ev["event"] == "end" and open_ is not None:
@@ -54,7 +60,7 @@ def _episodes(path: Path) -> list[tuple[float, float, str]]:
 def _expected(path: Path, robot: str, fps: int, action: str) -> list[dict]:
     """Per complete episode: the frame grid and the state and action lerobot must serve, resampled here."""
     states = _messages(path, f"/{robot}/state")
-    st_t = np.array([s["timestamp"]["sec"] + s["timestamp"]["nsec"] * 1e-9 for _, s in states])
+    st_t = np.array([_stamp(s) for _, s in states])
     q = np.array([s["joints"]["position"] for _, s in states])
     pos = np.array([[s["ee_pose"]["position"][k] for k in "xyz"] for _, s in states])
     quat = np.array([[s["ee_pose"]["orientation"][k] for k in "xyzw"] for _, s in states])
