@@ -73,7 +73,8 @@ def check_unique(specs: Sequence[CameraSpec]) -> None:
 class RenderProcess:
     """The camera process and its pipe: ``request`` a render, ``reply`` takes the answer."""
 
-    def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None, nice: int = 10):
+    def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None, nice: int = 10,
+                 stop: threading.Event | None = None):
         self.cameras = list(cameras)
         self.target = None if target is None else [float(v) for v in target]
         self.nice = nice
@@ -81,18 +82,28 @@ class RenderProcess:
         self.proc = None
         self.conn = None
         self.restarts = 0
+        self.stop = stop
         self.start()
 
-    def start(self) -> None:
+    def start(self) -> bool:
+        """Start the process and wait until it has loaded the arm; False (and no process) if ``stop`` was
+        set meanwhile — a stop during start-up is not kept waiting for it (it takes seconds on a busy machine)."""
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(target=serve_renders, args=(child, self.cameras, self.target, self.nice),
                                  name="camera-render", daemon=True)
         proc.start()
         child.close()
         self.proc, self.conn = proc, parent
-        if not parent.poll(START_TIMEOUT):
-            self.kill()
-            raise CameraError(f"the camera process did not start within {START_TIMEOUT:.0f} s")
+        t_end = time.monotonic() + START_TIMEOUT
+        while not parent.poll(0.1):
+            if self.stop is not None and self.stop.is_set():
+                self.kill()
+                return False
+            if not proc.is_alive() or time.monotonic() > t_end:
+                code = proc.exitcode
+                self.kill()
+                raise CameraError(f"the camera process died while starting (exit code {code})" if code is not None
+                                  else f"the camera process did not start within {START_TIMEOUT:.0f} s")
         try:
             kind, text, _, _ = parent.recv()
         except (EOFError, OSError):
@@ -101,6 +112,7 @@ class RenderProcess:
         if kind != "ready":
             self.kill()
             raise CameraError(f"the camera process could not start: {text}")
+        return True
 
     def request(self, req_id: int, t: float, q: Sequence[float], names: Sequence[str]) -> None:
         try:
@@ -122,17 +134,18 @@ class RenderProcess:
     def restart(self) -> None:
         self.kill()
         self.restarts += 1
-        self.start()
+        if not self.start():
+            raise CameraError("stopped while the camera process restarted")
 
     def kill(self) -> None:
         if self.proc is None:
             return
         try:
-            self.conn.send(None)
+            self.conn.send(None)         # it exits after the frame in hand (tens of ms)
         except (BrokenPipeError, OSError):
             pass
-        self.proc.join(2.0)
-        if self.proc.is_alive():
+        self.proc.join(0.5)
+        if self.proc.is_alive():         # it holds nothing worth waiting for
             self.proc.kill()
             self.proc.join(2.0)
         self.conn.close()
@@ -182,7 +195,11 @@ class CameraFace:
         self._pubs = {c.name: (session.declare_publisher(keys.camera_image(c.name)),
                                session.declare_publisher(keys.camera_calibration(c.name))) for c in self.cameras}
         self._followers: list = []
-        self.renderer = RenderProcess(self.cameras, target)
+        self.renderer = RenderProcess(self.cameras, target, stop=stop)
+        if self.renderer.proc is None:           # stopped while it started: nothing to schedule
+            self._stop.set()
+            self._thread = None
+            return
         self._thread = supervise(self._loop, "camera-scheduler", self._stop, self._die,
                                  on_restart=self._revive)
         log.info("cameras %s rendering in process %d", ", ".join(str(c) for c in self.cameras),
@@ -278,7 +295,8 @@ class CameraFace:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)          # it polls the pipe in 0.1 s steps; a restart under way is not waited for
+        if self._thread is not None:     # it polls the pipe in 0.1 s steps; a restart under way is not waited for
+            self._thread.join(0.5)
         for sub in self._followers:
             try:
                 sub.undeclare()

@@ -356,9 +356,9 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, n
             try:
                 req = conn.recv()
             except (EOFError, OSError):
-                return
+                os._exit(0)          # nothing to flush: skip the interpreter's teardown (a second of it)
             if req is None:
-                return
+                os._exit(0)
             req_id, t, q, names = req
             cpu0 = time.process_time()
             rig.pose_joints(q)
@@ -369,4 +369,4 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, n
             try:
                 conn.send((req_id, out, time.process_time() - cpu0))
             except (BrokenPipeError, OSError):
-                return
+                os._exit(0)
