@@ -24,6 +24,9 @@ VENV = Path(os.environ.get("LEROBOT_VENV", ROOT / ".venv-lerobot"))   # override
 PYTHON312 = os.environ.get("LEROBOT_BASE_PYTHON", "/root/.pyenv/versions/3.12.1/bin/python")
 REQUIREMENTS = ["torch==2.13.0", "lerobot[dataset,training]==0.7.1", "torchvision==0.28.0"]   # training: lerobot-train
 STAMP = VENV / ".lfd-stamp"
+# the wheels, kept outside the repository (CI runs in a fresh clone; the machine keeps its cache): a second
+# venv installs from them without downloading the 5.5 GB again
+WHEELS = Path(os.environ.get("LEROBOT_WHEELS", Path.home() / ".cache" / "lfd-panda" / "lerobot-wheels"))
 
 
 class LeRobotEnvError(RuntimeError):
@@ -44,13 +47,22 @@ def lerobot_python(log=print) -> Path:
         shutil.rmtree(VENV)
     log(f"making {VENV} ({want}; ~5.5 GB, a few minutes the first time)")
     subprocess.run([PYTHON312, "-m", "venv", str(VENV)], check=True)
-    r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", *REQUIREMENTS], capture_output=True, text=True)
-    if r.returncode != 0:
-        tail = "\n".join(line for line in r.stderr.splitlines() if "is ignored: it is neither" not in line)[-2000:]
-        raise LeRobotEnvError(f"pip install {want} into {VENV} failed:\n{tail}")
+    wheels_done = WHEELS / ".lfd-stamp"
+    if not (wheels_done.exists() and wheels_done.read_text() == want):
+        WHEELS.mkdir(parents=True, exist_ok=True)
+        _pip(py, "download", "--quiet", "-d", str(WHEELS), *REQUIREMENTS)
+        wheels_done.write_text(want)
+    _pip(py, "install", "--quiet", "--no-index", "--find-links", str(WHEELS), *REQUIREMENTS)
     STAMP.write_text(want)
     log(f"{VENV} made in {time.monotonic() - t0:.0f} s")
     return py
+
+
+def _pip(py: Path, *args: str) -> None:
+    r = subprocess.run([str(py), "-m", "pip", *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        tail = "\n".join(line for line in r.stderr.splitlines() if "is ignored: it is neither" not in line)[-2000:]
+        raise LeRobotEnvError(f"pip {args[0]} {' '.join(REQUIREMENTS)} failed:\n{tail}")
 
 
 if __name__ == "__main__":

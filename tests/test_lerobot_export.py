@@ -190,7 +190,7 @@ def test_decoded_frames_are_the_recorded_images_within_jpeg_and_video_error(expo
     want = _expected(path, robot, fps, action)
     d = np.load(str(root) + ".lerobot.npz")
     starts = np.cumsum([0] + [len(e["grid"]) for e in want])
-    checked = 0
+    checked = controls = 0
     for cam in ("scene", "wrist"):
         key = f"observation.images.{cam}"
         for k, e in enumerate(want):
@@ -200,12 +200,16 @@ def test_decoded_frames_are_the_recorded_images_within_jpeg_and_video_error(expo
                 assert frame.shape == jpeg.shape
                 assert psnr(frame, jpeg) > 30, (cam, k, i, psnr(frame, jpeg))   # the codec's error only
                 checked += 1
-                # control: the image of another instant of this episode is told apart (the arm moved)
+                # control: where the image of another instant of the episode is a different picture (the
+                # arm moved enough), the decoded frame is told apart from it
                 other = _jpeg_at(path, f"/{robot}/camera/{cam}/image",
                                  e["grid"][-1] if i == 0 else e["grid"][0])[1]
-                if cam == "scene" and np.abs(other.astype(int) - jpeg).max() > 60:
+                if psnr(other, jpeg) < psnr(frame, jpeg) - 6:
                     assert psnr(frame, other) < psnr(frame, jpeg) - 3
+                    controls += 1
     assert checked == 2 * 3 * 3
+    if name == "kinesthetic":                       # reaches of 15-30 cm: the control always applies somewhere
+        assert controls > 0
 
 
 def test_a_decoded_frame_is_the_render_of_its_state_within_jpeg_and_video_error(exported):
