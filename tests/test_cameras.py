@@ -105,10 +105,15 @@ def test_sim_run_publishes_images_and_calibrations_from_a_process_of_their_own()
                              "--duration", "6"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     got: queue.SimpleQueue = queue.SimpleQueue()
     keys = Keys()
-    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
-        sub = s.declare_subscriber(keys.cameras, lambda smp: got.put((str(smp.key_expr), smp.payload.to_bytes())))
-        _, err = proc.communicate(timeout=120)
-        sub.undeclare()
+    try:
+        with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+            sub = s.declare_subscriber(keys.cameras, lambda smp: got.put((str(smp.key_expr), smp.payload.to_bytes())))
+            _, err = proc.communicate(timeout=120)
+            sub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
     assert proc.returncode == 0, err[-2000:]
     msgs: dict[str, list] = {}
     while not got.empty():
@@ -256,9 +261,14 @@ def test_sim_run_with_cameras_ends_promptly_and_its_camera_process_with_it():
                              "--camera", "scene:64x48@10", "--camera", "wrist:64x48@10", "--duration", "3"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     lines = []
-    for line in proc.stderr:                  # the summary is the last line, printed when the run has ended
-        lines.append((time.monotonic(), line))
-    proc.wait(30)
+    try:
+        for line in proc.stderr:              # the summary is the last line, printed when the run has ended
+            lines.append((time.monotonic(), line))
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:               # a failed run must not outlive the test
+            proc.kill()
+            proc.wait(10)
     child = int(re.search(r"rendering in process (\d+)", "".join(x for _, x in lines)).group(1))
     ended = lines[-1][0]
     summary = json.loads(lines[-1][1])
