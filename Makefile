@@ -16,7 +16,8 @@ DEMO_TOOLS := python3-venv:python-venv
 TEST_TOOLS := $(DEMO_TOOLS) tmux:tmux xvfb:Xvfb xdotool:xdotool imagemagick:import \
               libgl1-mesa-dri:/usr/lib/*/dri/swrast_dri.so nodejs:node npm:npm
 
-.PHONY: install test bench chaos demo clean system-test system-demo
+
+.PHONY: install test bench chaos demo clean system-test system-demo lerobot-env
 
 install: system-demo $(STAMP)
 
@@ -72,6 +73,11 @@ $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet -e ".[test,bench]"
 	touch $(BENCH_STAMP)
 
+# LeRobot 0.7.1 in a Python 3.12 venv of its own (.venv-lerobot, ~5.5 GB): the loader the LeRobot export is
+# proven with. `make test` makes it too (tests/test_lerobot_export.py); this target only does it ahead.
+lerobot-env: $(STAMP)
+	$(PY) tests/lerobot_env.py
+
 bench: system-test $(BENCH_STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m bench.run
 
@@ -82,4 +88,4 @@ demo: system-demo $(STAMP)
 	$(PY) -m serve.demo --out out
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) .venv-lerobot out
