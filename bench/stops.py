@@ -225,7 +225,7 @@ def stop_once(case: Case, env: Env, sig: int, k: int, rng: random.Random, start_
     err.join(2)
     problem = None
     if p.returncode not in (0, 130):            # 130: collect record's "interrupted, file valid"
-        problem = f"exit status {p.returncode}: {err.text[-400:]!r}"
+        problem = f"exit status {p.returncode}: {err.text[-4000:]!r}"
     elif "Traceback" in err.text:
         problem = f"a traceback: {err.text[-600:]!r}"
     elif case.check is not None:
