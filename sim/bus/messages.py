@@ -18,7 +18,9 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Sequence
+from typing import Annotated, Any, ClassVar, Sequence
+
+import msgspec
 
 DEFAULT_ROBOT = "panda"
 WORLD_FRAME = "world"
@@ -172,42 +174,88 @@ def quat(q: Sequence[float]) -> dict:
 
 
 # ---------------------------------------------------------------- the boundary: untrusted bytes -> values
-# Every payload from outside (zenoh, WebSocket, MCAP) passes parse_json and the typed readers below,
-# which raise nothing but MessageError: size is capped before parsing, the number of arrays/objects
-# (hence the nesting depth) is bounded before json sees the text, NaN/Infinity literals are refused,
-# and numbers are accepted only as JSON numbers of sane magnitude (no bools, no strings, no 10^400).
+# Every payload from outside (zenoh, WebSocket, MCAP) passes parse_json or a typed decoder below, which
+# raise nothing but MessageError: size is capped before parsing, the number of arrays/objects (hence the
+# nesting depth) is bounded before the parser sees the bytes, NaN/Infinity literals are refused (they are
+# not JSON), numbers are accepted only as JSON numbers of a magnitude a double holds (no bools, no
+# strings, no 10^400), strings only as valid UTF-8 (no lone surrogates). The parser is msgspec's (C):
+# for the hot messages it also checks every field's type and range against a typed struct in the same
+# pass (``_wire``), about ten times faster than json + Python checks.
 MAX_PAYLOAD_BYTES = 256 * 1024      # default cap; a robot state is about 1 KB
 MAX_CONTAINERS = 256                # arrays + objects in one payload; our messages use fewer than 20
 MAX_SEC = 2**32                     # Foxglove's time is a uint32 of seconds
 _INT_BOUND = 2**63
-_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode   # never writes invalid JSON
+_ENCODER = msgspec.json.Encoder()   # the hot messages' structs; callers check finiteness (it writes NaN as null)
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode   # the others: never invalid JSON
+_ANY = msgspec.json.Decoder()
 
 
-def _reject_constant(name: str) -> None:
-    raise MessageError(f"{name} is not a finite number")
+def _bounded(payload: bytes | bytearray | memoryview | str, where: str, max_bytes: int) -> bytes | bytearray | str:
+    """The payload, if within ``max_bytes`` and the container bound (checked on the raw bytes, unparsed)."""
+    n = len(payload)
+    if n > max_bytes:
+        raise MessageError(f"{where}: payload of {n} bytes exceeds the {max_bytes}-byte cap")
+    if isinstance(payload, memoryview):
+        payload = payload.tobytes()
+    if isinstance(payload, str):
+        containers = payload.count("[") + payload.count("{")
+    else:
+        containers = payload.count(b"[") + payload.count(b"{")
+    if containers > MAX_CONTAINERS:
+        raise MessageError(f"{where}: more than {MAX_CONTAINERS} arrays/objects (nesting bound)")
+    return payload
+
+
+def _refusal(e: Exception, payload: bytes | bytearray | str, where: str) -> MessageError:
+    """msgspec's (or a recursion) error as our one-line MessageError, naming ``where`` and the field."""
+    if isinstance(e, msgspec.ValidationError):
+        text, _, at = str(e).partition(" - at `$")
+        field = at.rstrip("`").lstrip(".")
+        if text.startswith("Number out of range") or text.startswith("Integer value out of range"):
+            text = "a non-finite or out-of-range number"
+        text = text.replace("`", "")
+        return MessageError(f"{where}: {field + ': ' if field else ''}{text[:1].lower()}{text[1:]}")
+    literal = (b"NaN", b"Infinity") if not isinstance(payload, str) else ("NaN", "Infinity")
+    if isinstance(e, msgspec.DecodeError) and (literal[0] in payload or literal[1] in payload):
+        return MessageError(f"{where}: NaN or Infinity is not a finite number")
+    if isinstance(e, msgspec.DecodeError) and "UTF-8" in str(e) or "truncated" in str(e):
+        return MessageError(f"{where}: not JSON in valid UTF-8 ({str(e)[:80]})")
+    return MessageError(f"{where}: not JSON")
 
 
 def parse_json(payload: bytes | bytearray | memoryview | str, where: str,
                max_bytes: int = MAX_PAYLOAD_BYTES) -> Any:
     """UTF-8 JSON bytes -> Python values, or :class:`MessageError` naming ``where`` and the problem."""
-    n = len(payload)
-    if n > max_bytes:
-        raise MessageError(f"{where}: payload of {n} bytes exceeds the {max_bytes}-byte cap")
-    if isinstance(payload, str):
-        text = payload
-    else:
-        try:
-            text = bytes(payload).decode("utf-8")
-        except UnicodeDecodeError:
-            raise MessageError(f"{where}: not UTF-8 text") from None
-    if text.count("[") + text.count("{") > MAX_CONTAINERS:
-        raise MessageError(f"{where}: more than {MAX_CONTAINERS} arrays/objects (nesting bound)")
+    raw = _bounded(payload, where, max_bytes)
     try:
-        return json.loads(text, parse_constant=_reject_constant)
-    except MessageError as e:
-        raise MessageError(f"{where}: {e}") from None
-    except (ValueError, RecursionError):
-        raise MessageError(f"{where}: not JSON") from None
+        return _ANY.decode(raw)
+    except (msgspec.MsgspecError, RecursionError, ValueError) as e:
+        raise _refusal(e, raw, where) from None
+
+
+def _decode_wire(decoder: msgspec.json.Decoder, payload: bytes | bytearray | memoryview | str, where: str,
+                 max_bytes: int) -> Any:
+    """Untrusted JSON -> the typed wire struct of ``decoder``; raises only :class:`MessageError`."""
+    raw = _bounded(payload, where, max_bytes)
+    try:
+        return decoder.decode(raw)
+    except (msgspec.MsgspecError, RecursionError, ValueError) as e:
+        raise _refusal(e, raw, where) from None
+
+
+def _convert(d: Any, wire: type) -> Any:
+    """Already parsed JSON values (e.g. an MCAP record's) -> the wire struct, checked as by its decoder."""
+    try:
+        return msgspec.convert(d, wire)
+    except (msgspec.MsgspecError, RecursionError, ValueError) as e:
+        raise _refusal(e, "", "") from None
+
+
+def _finite(values: Sequence[float], what: str) -> None:
+    """Refuse to write a non-finite value (JSON has none; msgspec would write null). One sum in the
+    common case; the exact test only when the sum is not finite (finite values may overflow it)."""
+    if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+        raise MessageError(f"{what}: a non-finite value cannot be encoded")
 
 
 def _kind(x: Any) -> str:
@@ -268,6 +316,114 @@ def _get(d: dict, key: str, where: str) -> Any:
     return d[key]
 
 
+# ---------------------------------------------------------------- wire structs of the hot messages
+# The JSON shapes of lfd.RobotState, lfd.VelocityCommand and lfd.WrenchStamped as msgspec structs: the
+# decoder checks every type and range in C as it parses (unknown fields are skipped; the container bound
+# above keeps what it skips shallow), the encoder writes the same keys in the same order as ``to_json``.
+_Finite = float                      # msgspec refuses NaN/Infinity literals and numbers out of a double's range
+_Sec = Annotated[int, msgspec.Meta(ge=0, lt=MAX_SEC)]
+_Nsec = Annotated[int, msgspec.Meta(ge=0, lt=1_000_000_000)]
+_Seq = Annotated[int, msgspec.Meta(ge=0, le=_INT_BOUND - 1)]
+
+
+class _Time(msgspec.Struct, gc=False):
+    sec: _Sec
+    nsec: _Nsec
+
+
+class _Vec3(msgspec.Struct, gc=False, frozen=True):
+    x: _Finite
+    y: _Finite
+    z: _Finite
+
+
+class _Quat(msgspec.Struct, gc=False):
+    x: _Finite
+    y: _Finite
+    z: _Finite
+    w: _Finite
+
+
+class _Joints(msgspec.Struct, gc=False):
+    name: list[str]
+    position: list[_Finite]
+    velocity: list[_Finite]
+    effort: list[_Finite]
+
+
+class _Pose(msgspec.Struct, gc=False):
+    position: _Vec3
+    orientation: _Quat
+
+
+class _Twist(msgspec.Struct, gc=False):
+    linear: _Vec3
+    angular: _Vec3
+
+
+class _StateWire(msgspec.Struct, gc=False):
+    timestamp: _Time
+    seq: _Seq
+    frame_id: str
+    joints: _Joints
+    ee_pose: _Pose
+    ee_twist: _Twist
+
+
+_ZERO3 = _Vec3(0.0, 0.0, 0.0)
+
+
+class _CommandWire(msgspec.Struct, gc=False):
+    timestamp: _Time
+    seq: _Seq
+    linear: _Vec3
+    source: str = ""
+    frame_id: str = WORLD_FRAME
+    angular: _Vec3 = _ZERO3
+
+
+class _CommandOut(msgspec.Struct, gc=False):     # the order to_json writes
+    timestamp: _Time
+    seq: int
+    source: str
+    frame_id: str
+    linear: _Vec3
+    angular: _Vec3
+
+
+class _WrenchWire(msgspec.Struct, gc=False):
+    timestamp: _Time
+    force: _Vec3
+    frame_id: str = WORLD_FRAME
+    source: str = ""
+    label: str = ""
+    torque: _Vec3 = _ZERO3
+
+
+class _WrenchOut(msgspec.Struct, gc=False):
+    timestamp: _Time
+    frame_id: str
+    source: str
+    label: str
+    force: _Vec3
+    torque: _Vec3
+
+
+_STATE_DECODER = msgspec.json.Decoder(_StateWire)
+_COMMAND_DECODER = msgspec.json.Decoder(_CommandWire)
+_WRENCH_DECODER = msgspec.json.Decoder(_WrenchWire)
+
+
+def _time(t: float) -> _Time:
+    s = stamp(t)
+    return _Time(s["sec"], s["nsec"])
+
+
+def _v3(v: Sequence[float]) -> _Vec3:
+    x, y, z = v
+    return _Vec3(float(x), float(y), float(z))
+
+
 # ---------------------------------------------------------------- our messages
 class Message:
     """Base of the ``lfd.*`` dataclass messages: JSON in and out, one schema each."""
@@ -283,7 +439,11 @@ class Message:
         raise NotImplementedError
 
     def encode(self) -> bytes:
-        return _ENCODE(self.to_json()).encode()
+        """Compact JSON; :class:`MessageError` for a value JSON cannot hold (NaN, Infinity)."""
+        try:
+            return _ENCODE(self.to_json()).encode()
+        except ValueError as e:
+            raise MessageError(f"{self.SCHEMA_NAME}: {e}") from None
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "",
@@ -370,25 +530,39 @@ class RobotState(Message):
 
     @classmethod
     def from_json(cls, d: Any) -> "RobotState":
-        joints = _get(d, "joints", "state")
-        names = _get(joints, "name", "joints")
-        if not isinstance(names, list) or not all(type(n) is str for n in names):
-            raise MessageError("joints.name: expected an array of strings")
-        n = len(names)
-        pose, twist = _get(d, "ee_pose", "state"), _get(d, "ee_twist", "state")
-        return cls(
-            t=unstamp(_get(d, "timestamp", "state")),
-            seq=integer(_get(d, "seq", "state"), "seq"),
-            joint_names=names,
-            q=_finite_array(_get(joints, "position", "joints"), "joints.position", n),
-            dq=_finite_array(_get(joints, "velocity", "joints"), "joints.velocity", n),
-            tau=_finite_array(_get(joints, "effort", "joints"), "joints.effort", n),
-            ee_position=_finite_list(_get(pose, "position", "ee_pose"), "xyz", "ee_pose.position"),
-            ee_orientation=_finite_list(_get(pose, "orientation", "ee_pose"), "xyzw", "ee_pose.orientation"),
-            ee_linear_velocity=_finite_list(_get(twist, "linear", "ee_twist"), "xyz", "ee_twist.linear"),
-            ee_angular_velocity=_finite_list(_get(twist, "angular", "ee_twist"), "xyz", "ee_twist.angular"),
-            frame_id=string(_get(d, "frame_id", "state"), "frame_id"),
-        )
+        return cls._from_wire(_convert(d, _StateWire), "state")
+
+    @classmethod
+    def _from_wire(cls, w: _StateWire, where: str) -> "RobotState":
+        j = w.joints
+        n = len(j.name)
+        for name, values in (("position", j.position), ("velocity", j.velocity), ("effort", j.effort)):
+            if len(values) != n:
+                raise MessageError(f"{where}: joints.{name}: expected {n} values (one per name), got {len(values)}")
+        p, o = w.ee_pose.position, w.ee_pose.orientation
+        lv, av = w.ee_twist.linear, w.ee_twist.angular
+        return cls(t=w.timestamp.sec + w.timestamp.nsec * 1e-9, seq=w.seq, joint_names=j.name, q=j.position,
+                   dq=j.velocity, tau=j.effort, ee_position=[p.x, p.y, p.z], ee_orientation=[o.x, o.y, o.z, o.w],
+                   ee_linear_velocity=[lv.x, lv.y, lv.z], ee_angular_velocity=[av.x, av.y, av.z],
+                   frame_id=w.frame_id)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "",
+               max_bytes: int = MAX_PAYLOAD_BYTES) -> "RobotState":
+        where = key or cls.SCHEMA_NAME
+        return cls._from_wire(_decode_wire(_STATE_DECODER, payload, where, max_bytes), where)
+
+    def encode(self) -> bytes:
+        q, dq, tau = list(map(float, self.q)), list(map(float, self.dq)), list(map(float, self.tau))
+        p, o = _v3(self.ee_position), self.ee_orientation
+        lv, av = _v3(self.ee_linear_velocity), _v3(self.ee_angular_velocity)
+        o = _Quat(float(o[0]), float(o[1]), float(o[2]), float(o[3]))
+        if not math.isfinite(sum(q) + sum(dq) + sum(tau) + p.x + p.y + p.z + o.x + o.y + o.z + o.w + lv.x + lv.y
+                             + lv.z + av.x + av.y + av.z):
+            _finite(q + dq + tau + [p.x, p.y, p.z, o.x, o.y, o.z, o.w, lv.x, lv.y, lv.z, av.x, av.y, av.z],
+                    self.SCHEMA_NAME)
+        return _ENCODER.encode(_StateWire(_time(self.t), int(self.seq), self.frame_id,
+                                          _Joints(list(self.joint_names), q, dq, tau), _Pose(p, o), _Twist(lv, av)))
 
 
 KEYBOARD_SOURCE = "keyboard"                  # command sources of the teleoperation faces (a person)
@@ -441,16 +615,24 @@ class VelocityCommand(Message):
 
     @classmethod
     def from_json(cls, d: Any) -> "VelocityCommand":
-        seq = integer(_get(d, "seq", "command"), "seq")
-        angular = d.get("angular", {"x": 0.0, "y": 0.0, "z": 0.0})
-        return cls(
-            t=unstamp(_get(d, "timestamp", "command")),
-            seq=seq,
-            linear=_finite_list(_get(d, "linear", "command"), "xyz", "linear"),
-            angular=_finite_list(angular, "xyz", "angular"),
-            source=string(d.get("source", ""), "source"),
-            frame_id=string(d.get("frame_id", WORLD_FRAME), "frame_id"),
-        )
+        return cls._from_wire(_convert(d, _CommandWire))
+
+    @classmethod
+    def _from_wire(cls, w: _CommandWire) -> "VelocityCommand":
+        lin, ang = w.linear, w.angular
+        return cls(t=w.timestamp.sec + w.timestamp.nsec * 1e-9, seq=w.seq, linear=[lin.x, lin.y, lin.z],
+                   angular=[ang.x, ang.y, ang.z], source=w.source, frame_id=w.frame_id)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "",
+               max_bytes: int = MAX_PAYLOAD_BYTES) -> "VelocityCommand":
+        return cls._from_wire(_decode_wire(_COMMAND_DECODER, payload, key or cls.SCHEMA_NAME, max_bytes))
+
+    def encode(self) -> bytes:
+        lin, ang = _v3(self.linear), _v3(self.angular)
+        if not math.isfinite(lin.x + lin.y + lin.z + ang.x + ang.y + ang.z):
+            _finite([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], self.SCHEMA_NAME)
+        return _ENCODER.encode(_CommandOut(_time(self.t), int(self.seq), self.source, self.frame_id, lin, ang))
 
 
 @dataclass
@@ -496,15 +678,24 @@ class WrenchStamped(Message):
 
     @classmethod
     def from_json(cls, d: Any) -> "WrenchStamped":
-        t = unstamp(_get(d, "timestamp", "wrench"))
-        return cls(
-            t=t,
-            force=_finite_list(_get(d, "force", "wrench"), "xyz", "force"),
-            torque=_finite_list(d.get("torque", {"x": 0, "y": 0, "z": 0}), "xyz", "torque"),
-            source=string(d.get("source", ""), "source"),
-            label=string(d.get("label", ""), "label"),
-            frame_id=string(d.get("frame_id", WORLD_FRAME), "frame_id"),
-        )
+        return cls._from_wire(_convert(d, _WrenchWire))
+
+    @classmethod
+    def _from_wire(cls, w: _WrenchWire) -> "WrenchStamped":
+        f, tq = w.force, w.torque
+        return cls(t=w.timestamp.sec + w.timestamp.nsec * 1e-9, force=[f.x, f.y, f.z], torque=[tq.x, tq.y, tq.z],
+                   source=w.source, label=w.label, frame_id=w.frame_id)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "",
+               max_bytes: int = MAX_PAYLOAD_BYTES) -> "WrenchStamped":
+        return cls._from_wire(_decode_wire(_WRENCH_DECODER, payload, key or cls.SCHEMA_NAME, max_bytes))
+
+    def encode(self) -> bytes:
+        f, tq = _v3(self.force), _v3(self.torque)
+        if not math.isfinite(f.x + f.y + f.z + tq.x + tq.y + tq.z):
+            _finite([f.x, f.y, f.z, tq.x, tq.y, tq.z], self.SCHEMA_NAME)
+        return _ENCODER.encode(_WrenchOut(_time(self.t), self.frame_id, self.source, self.label, f, tq))
 
 
 @dataclass
