@@ -47,13 +47,14 @@ an answer counts if it arrives within ``ANSWER_HORIZON`` ticks of its state, lat
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import zenoh
@@ -65,11 +66,18 @@ from sim.bus.messages import (MAX_PAYLOAD_BYTES, TELEOP_SOURCES, Keys, MessageEr
 from sim.bus.transport import json_encoding
 from sim.faces import Face, FaceDied, FaceFactory
 from sim.pacer import Pacer
+from sim.stagecpu import StageCpu
 from sim.ticklog import TickLogWriter
+
+if TYPE_CHECKING:
+    from sim.world.panda import PandaReading
 
 log = logging.getLogger("sim.node")
 ANSWER_HORIZON = 1024        # ticks an answer may take before its state counts as lost
 LATENCY_WINDOW = 1 << 16     # latest latencies kept for the percentiles
+_ZERO3 = (0.0, 0.0, 0.0)
+_NO_FORCE = np.zeros(3)
+_NO_FORCE.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -328,7 +336,13 @@ class RobotNode:
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event | None = None, faces: Sequence["Face"] = ()) -> dict:
         """Tick until the duration or ``stop``; each face's ``on_tick(state, push_force)`` gets every state
-        as it is published, with the push of the step that led to it (in this thread)."""
+        as it is published, with the push of the step that led to it (in this thread).
+
+        One tick: **publish** the state the last step left (encode, put, hand it to the faces), wait (for
+        the answer in lockstep; for the period's end, then briefly for the answer, in real time),
+        **control** (take the queued commands, the robot's own limits, pushes, torques), **physics** (one
+        step, one read of the arm: the next state and the next control's input). The thread CPU of the
+        three stages is sampled (:class:`~sim.stagecpu.StageCpu`) and reported as ``tick_cpu_us``."""
         s, k = self.settings, self.keys
         stop = stop or threading.Event()
         state_pub = self.session.declare_publisher(k.state, encoding=json_encoding("lfd.RobotState"),
@@ -341,33 +355,40 @@ class RobotNode:
         book = _Book()
         rows = (None if s.tick_log is None else
                 _RowQueue(TickLogWriter(s.tick_log, {"settings": {k_: str(v_) for k_, v_ in vars(s).items()}}), book))
+        cpu = StageCpu(("publish", "control", "physics", "log"))
         latest: _Command | None = None
         holding = False
         pushing = False
         push_label = ""
-        force = np.zeros(3)
+        force = _NO_FORCE
         n_ticks = None if s.duration is None else int(round(s.duration / s.dt))
+        panda, world, controller, limiter = self.panda, self.world, self.controller, self.limiter
         try:
             if s.lockstep:
                 self._wait_for_subscriber(state_pub, stop, faces)
             cpu0, wall0 = time.process_time(), time.perf_counter()
             pacer = Pacer(s.dt)
             seq = 0
-            state = self.panda.state(seq)
+            reading = panda.read()
+            state = panda.state_of(reading, seq, world.t)
             while not stop.is_set() and (n_ticks is None or seq < n_ticks):
                 # publish the state, then wait: for its answer (lockstep) or for the tick's end (real
                 # time: the answer arrives while this thread sleeps, so the callback gets the GIL at once)
+                cpu.sample()
                 payload = state.encode()
                 sent_wall = book.sent(seq, state.t)
                 state_pub.put(payload)
                 for face in faces:
                     face.on_tick(state, force)
+                cpu.mark()
                 if s.lockstep:
                     latest, ok = self._wait_answer(state_pub, payload, seq, latest, book)
                     if not ok:
                         self.stats["timeouts"] += 1
+                    cpu.mark(skip=True)
                 else:
                     pacer.wait()
+                    cpu.mark(skip=True)
                     latest = self._newest(latest, book)
                     if not book.answered(seq) and s.answer_grace > 0:
                         latest = self._await_answer(seq, latest, book, pacer.next + s.answer_grace)
@@ -375,58 +396,51 @@ class RobotNode:
                         self.stats["late"] += 1   # this tick goes on without the answer to its state
                 # too old (or none yet)? hold still where the arm is
                 if latest is None:
-                    age = np.inf
+                    age = math.inf
                 elif s.lockstep:
-                    age = self.world.t - latest.arrived_sim
+                    age = world.t - latest.arrived_sim
                 else:
                     age = time.perf_counter() - latest.arrived_wall
                 hold = age > s.deadline
-                if hold and not holding:
-                    self.controller.reset()          # desired pose := measured pose
-                    self.stats["holds"] += 1
-                    if latest is not None:       # normal when a teleoperator lets go; a warning for a policy
-                        log.log(logging.INFO if self.teach_when_idle or latest.cmd.source in TELEOP_SOURCES
-                                else logging.WARNING, "command older than %.0f ms: %s", 1e3 * s.deadline,
-                                "teaching mode" if self.teach_when_idle else "holding still")
-                elif holding and not hold:           # moving again: from where the arm is now, not from
-                    # where it began to hold (no catch-up jump); after teaching, in the posture it was left in
-                    self.controller.reset(posture=self.teaching)
-                if hold and self.teach_when_idle and not self.teaching:
-                    self._teacher.reset()            # yield from here, keeping orientation and posture
+                if hold != holding:
+                    self._hold_changed(hold, latest, reading)
                 holding = hold
                 self.teaching = hold and self.teach_when_idle
                 if hold:
-                    self.limiter.reset()             # stopping is immediate; moving again ramps from rest
-                    v, w = np.zeros(3), np.zeros(3)
+                    v, w = _ZERO3, _ZERO3
                 else:                                # the robot's own bounds, whoever sent the command
-                    v = self.limiter(latest.cmd.linear, self.world.t)
-                    w = self.limiter.angular(latest.cmd.angular)
-                reading = self.panda.read()
+                    v = limiter.bound(latest.cmd.linear, world.t)
+                    w = limiter.angular_bound(latest.cmd.angular)
                 if len(self._push_inbox):
                     self._take_pushes()
-                force = np.asarray(self.pushes.force_at(self.world.t), dtype=float)
+                force = self.pushes.force_at(world.t)
                 if self.live_pushes:
-                    force = force + self.live_pushes.force_at(self.world.t)
-                active = bool(np.any(force != 0.0))
+                    force = force + self.live_pushes.force_at(world.t)
+                active = bool(force.any())
                 if active:
-                    push_label = ",".join(p.label for p in self.pushes.active(self.world.t)
-                                          + self.live_pushes.active(self.world.t))
+                    push_label = ",".join(p.label for p in self.pushes.active(world.t)
+                                          + self.live_pushes.active(world.t))
                 if active or pushing:       # publish during a push and once after it (zero, same label)
-                    wrench_pub.put(WrenchStamped(t=self.world.t, force=force.tolist(), source="push",
+                    wrench_pub.put(WrenchStamped(t=world.t, force=list(force), source="push",
                                                  label=push_label).encode())
                 pushing = active
-                tau = (self._teacher.torques(reading) if self.teaching else
-                       self.controller.torques(v, s.dt, w, reading))
-                self.panda.apply_torques(tau)
+                panda.apply_torque_list(self._teacher.torques(reading) if self.teaching else
+                                        controller.torque_list(v, s.dt, w, reading))
                 if active:
-                    self.panda.apply_external_force(force)
-                if rows is not None:
-                    rows.add(seq, (state.t, sent_wall, hold, -1 if latest is None else latest.cmd.seq,
-                                   float(age), reading.ee_position, v, force))
-                self.world.step()
+                    panda.apply_external_force(force, reading.ee_position)
+                cpu.mark()
+                t_pub, position = state.t, reading.ee_position
+                world.step()
                 seq += 1
+                reading = panda.read()
+                state = panda.state_of(reading, seq, world.t)
+                cpu.mark()
+                if rows is not None:
+                    rows.add(seq - 1, (t_pub, sent_wall, hold, -1 if latest is None else latest.cmd.seq,
+                                       age, position, v, force))
+                cpu.mark()
+                cpu.done()
                 self.stats["ticks"] = seq
-                state = self.panda.state(seq)
             if not s.lockstep:
                 self.stats["overruns"] = pacer.overruns
                 time.sleep(0.05)             # the answer to the last state
@@ -442,12 +456,33 @@ class RobotNode:
             book.finalise_all()
             self.stats["lost"] = book.lost
             self.stats["latency_ms"] = book.latency_ms()
+            self.stats["tick_cpu_us"] = cpu.summary()
             self.stats["dropped"] = self.drops.counts()
             self.stats["malformed"] = self.stats["dropped"].get("malformed", 0)
             self.stats["final_position"] = self.panda.read().ee_position.tolist()
             if rows is not None:
                 rows.close(self.stats)
         return self.stats
+
+    def _hold_changed(self, hold: bool, latest: _Command | None, reading: PandaReading) -> None:
+        """Into a hold: desired pose := measured pose, the limiter forgets (stopping is immediate). Out of
+        it: from where the arm is now, not from where it began to hold (no catch-up jump), the command
+        ramping from the arm's own velocity (a held arm still settles: ramping from a zero it is not at
+        made the arm overshoot the plateau); after teaching, in the posture it was left in."""
+        s = self.settings
+        if hold:
+            self.controller.reset()
+            self.limiter.reset()
+            self.stats["holds"] += 1
+            if latest is not None:       # normal when a teleoperator lets go; a warning for a policy
+                log.log(logging.INFO if self.teach_when_idle or latest.cmd.source in TELEOP_SOURCES
+                        else logging.WARNING, "command older than %.0f ms: %s", 1e3 * s.deadline,
+                        "teaching mode" if self.teach_when_idle else "holding still")
+            if self.teach_when_idle:
+                self._teacher.reset()            # yield from here, keeping orientation and posture
+        else:
+            v0 = self.limiter.start_from(reading.ee_linear_velocity, self.world.t)
+            self.controller.reset(posture=self.teaching, velocity=v0)
 
     def _take_pushes(self) -> None:
         """Start the pushes requested on ``<robot>/cmd/push`` (decoded and bounded here, in the tick)."""

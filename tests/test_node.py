@@ -231,3 +231,27 @@ def test_per_tick_tables_stay_bounded():
     book.finalise_all()
     assert book.finalised == 5 * ANSWER_HORIZON and book.lost == book.finalised // 2
     assert book.latency_ms()["p50"] == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("direction", [(100.0, -50.0, 0.0), (0.0, 10.0, 0.0)], ids=["out-of-reach", "sideways"])
+def test_the_arm_keeps_its_speed_limit_with_stalls_ramps_from_rest_and_out_of_reach(tmp_path, direction):
+    """A physical bound on a lockstep run: a publisher demanding 10 m/s or more (Foxglove's hostile flood,
+    +x −y, towards and past the edge of the workspace; or sideways, within it) from the reach task's start,
+    going silent for 110 ticks every 300 (the robot holds after its 50 ms deadline, then moves again). The
+    commands the robot applies are bounded, and the arm itself — its measured end-effector speed in every
+    published state — stays within 2 % of the limit: at the ramps' ends, moving again after each stall,
+    and at full stretch. (Before: 2.4 x the limit at the stretch, 1.025 x moving again.)"""
+    port, log = free_port(), tmp_path / "ticks.bin"
+    p = _sim(["--lockstep", "--duration", "3.0", "--task", "reach", "--lockstep-timeout", "0.003"], port, log)
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        cmd = Commander(s, lambda st: None if st.seq % 300 >= 190 else list(direction), source="flood")
+        stats = _finish(p, timeout=300)
+        cmd.close()
+    d = read_tick_log(log)
+    limit = 0.25                                        # the robot's default speed limit
+    assert stats["ticks"] == 3000 and stats["holds"] >= 9   # it held in every stall, and moved again after
+    assert np.linalg.norm(d["velocity_cmd"], axis=1).max() <= limit + 1e-9
+    speed = np.array([np.linalg.norm(st.ee_linear_velocity) for st in cmd.states])
+    assert speed.size > 2000 and speed.max() <= 1.02 * limit, speed.max()
+    assert _speed(d).max() <= 1.02 * limit
+    assert np.linalg.norm(d["position"][-1, :2] - d["position"][0, :2]) > 0.15     # it went far, at the limit

@@ -63,8 +63,19 @@ class VelocityLimiter:
     def reset(self) -> None:
         self._last, self._t = (0.0, 0.0, 0.0), None
 
+    def start_from(self, velocity, t: float) -> tuple[float, float, float]:
+        """Ramp from ``velocity`` (bounded to the speed limit) as if it had been the command a tick before
+        ``t``: the robot moving again after a hold accelerates from what the arm does, not from a zero that
+        the arm, still settling, is not at. Returns the start."""
+        self._last, self._t = bounded3(velocity, self.limits.max_speed), t - TICK
+        return self._last
+
     def __call__(self, v_desired: np.ndarray, t: float) -> np.ndarray:
         """The bounded command for a desired velocity at time ``t`` (s); non-finite input -> zero."""
+        return np.array(self.bound(v_desired, t))
+
+    def bound(self, v_desired, t: float) -> tuple[float, float, float]:
+        """:meth:`__call__` as three floats (the hot paths: no array per tick)."""
         x, y, z = bounded3(v_desired, self.limits.max_speed)
         dt = math.inf if self._t is None else t - self._t
         if not 0.0 <= dt <= self.limits.restart_after:
@@ -74,8 +85,11 @@ class VelocityLimiter:
         lx, ly, lz = self._last
         dx, dy, dz = bounded3((x - lx, y - ly, z - lz), self.limits.max_accel * dt)
         self._last, self._t = (lx + dx, ly + dy, lz + dz), t
-        return np.array(self._last)
+        return self._last
 
     def angular(self, w_desired: np.ndarray) -> np.ndarray:
         """The bounded angular velocity (rad/s); non-finite input -> zero."""
         return np.array(bounded3(w_desired, self.limits.max_angular_speed))
+
+    def angular_bound(self, w_desired) -> tuple[float, float, float]:
+        return bounded3(w_desired, self.limits.max_angular_speed)

@@ -32,7 +32,6 @@ design their damping from the task-space inertia, so they stay well damped with 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
@@ -48,12 +47,21 @@ FINGER_JOINTS = (9, 10)
 MOVABLE_JOINTS = ARM_JOINTS + FINGER_JOINTS
 ARM_LIST = list(ARM_JOINTS)
 N_ARM = 7
+_ZERO3, _ZEROS7, _ZEROS9 = [0.0] * 3, [0.0] * 7, [0.0] * 9     # read-only arguments of PyBullet calls
+SHOULDER_LINK = 1                     # link whose frame origin lies on joint 2's axis (z = 0.333 m)
+WRIST_LINK = 4                        # link whose frame origin is joint 5's (the wrist)
+# the elbow: upper arm (joint 2 -> 4) and forearm (joint 4 -> 5) lengths (m) and the joint-4 angle at
+# which they are collinear (rad): the arm fully stretched, a singularity (Franka's kinematics)
+ELBOW_UPPER = math.hypot(0.316, 0.0825)
+ELBOW_LOWER = math.hypot(0.384, 0.0825)
+ELBOW_STRAIGHT = -(math.atan2(0.0825, 0.316) + math.atan2(0.0825, 0.384))
 
 # Real Panda limits (Franka datasheet): rad, rad/s, N·m.
 Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 DQ_MAX = np.array([2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100])
 TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+TAU_MAX_LIST = TAU_MAX.tolist()
 FINGER_OPENING = 0.02                 # m per finger, held fixed
 FINGER_FORCE_MAX = 20.0               # N
 
@@ -70,18 +78,45 @@ def _floats(v: Sequence[float]) -> list[float]:
     return [float(x) for x in v]
 
 
-@dataclass
 class PandaReading:
-    """One read of the arm (7 arm joints only) and its end effector, world frame."""
+    """One read of the arm (7 arm joints only) and its end effector, world frame.
 
-    q: np.ndarray              # (7,) rad
-    dq: np.ndarray             # (7,) rad/s
-    ee_position: np.ndarray    # (3,) m
-    ee_orientation: np.ndarray  # (4,) quaternion x, y, z, w
-    ee_linear_velocity: np.ndarray   # (3,) m/s
-    ee_angular_velocity: np.ndarray  # (3,) rad/s
-    q9: list[float]            # all 9 movable joints (arm + fingers), as lists for PyBullet
-    dq9: list[float]
+    Two views of the same numbers: numpy arrays (``q``, ``dq``, ``ee_*``; the end-effector ones made when
+    first asked for) for code that computes with them, and the plain floats PyBullet gave (``q9``,
+    ``dq9``: all 9 movable joints; ``xyz``, ``quat``, ``vel``, ``omega``: tuples) for a control tick, where
+    numpy's per-call overhead on 3-vectors costs more than the arithmetic.
+    """
+
+    __slots__ = ("qdq", "q9", "dq9", "xyz", "quat", "vel", "omega")
+
+    def __init__(self, qdq: np.ndarray, q9: list[float], dq9: list[float], link: tuple):
+        self.qdq = qdq                 # (2, 7): q and dq of the arm, one array (rad, rad/s)
+        self.q9, self.dq9 = q9, dq9
+        self.xyz, self.quat, self.vel, self.omega = link[4], link[5], link[6], link[7]
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.qdq[0]
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.qdq[1]
+
+    @property
+    def ee_position(self) -> np.ndarray:            # (3,) m
+        return np.array(self.xyz)
+
+    @property
+    def ee_orientation(self) -> np.ndarray:         # (4,) quaternion x, y, z, w
+        return np.array(self.quat)
+
+    @property
+    def ee_linear_velocity(self) -> np.ndarray:     # (3,) m/s
+        return np.array(self.vel)
+
+    @property
+    def ee_angular_velocity(self) -> np.ndarray:    # (3,) rad/s
+        return np.array(self.omega)
 
 
 class Panda:
@@ -111,9 +146,10 @@ class Panda:
         self._torque_mode = False
         self._fingers = [FINGER_OPENING, FINGER_OPENING]
         self._finger_velocities = [0.0, 0.0]
-        self.last_torques = np.zeros(N_ARM)
         self._last_torque_list: list[float] | None = None    # what reapply_torques sends
         self.reset_joints(q0)
+        self.shoulder = tuple(pb.getLinkState(self.body, SHOULDER_LINK, computeForwardKinematics=1,
+                                              physicsClientId=client)[4])      # fixed base: a constant
 
     # ------------------------------------------------------------ state
     def reset_joints(self, q: Sequence[float], dq: Sequence[float] | None = None) -> None:
@@ -149,6 +185,10 @@ class Panda:
         ls = pb.getLinkState(self.body, EE_LINK, computeForwardKinematics=1, physicsClientId=self.client)
         return np.array(ls[4]), np.array(ls[5])
 
+    def wrist_position(self) -> tuple[float, float, float]:
+        """Joint 5's origin (m, world): where the forearm ends."""
+        return pb.getLinkState(self.body, WRIST_LINK, computeForwardKinematics=1, physicsClientId=self.client)[4]
+
     def ee_velocity(self) -> tuple[np.ndarray, np.ndarray]:
         """End-effector linear (m/s) and angular (rad/s) velocity, world frame."""
         ls = pb.getLinkState(self.body, EE_LINK, computeLinkVelocity=1, computeForwardKinematics=1,
@@ -156,14 +196,12 @@ class Panda:
         return np.array(ls[6]), np.array(ls[7])
 
     def read(self) -> PandaReading:
-        """Joints and end effector in one go (what a controller needs each tick)."""
+        """Joints and end effector in one go (what a controller needs each tick): two PyBullet queries."""
         s = pb.getJointStates(self.body, MOVABLE_JOINTS, physicsClientId=self.client)
         q9, dq9 = [x[0] for x in s], [x[1] for x in s]
         self._fingers, self._finger_velocities = q9[N_ARM:], dq9[N_ARM:]
         ls = pb.getLinkState(self.body, EE_LINK, 1, 1, physicsClientId=self.client)   # with velocity, with FK
-        qdq = np.array((q9[:N_ARM], dq9[:N_ARM]))           # one array for both: fewer numpy calls per tick
-        return PandaReading(qdq[0], qdq[1], np.array(ls[4]), np.array(ls[5]),
-                            np.array(ls[6]), np.array(ls[7]), q9, dq9)
+        return PandaReading(np.array((q9[:N_ARM], dq9[:N_ARM])), q9, dq9, ls)
 
     # ------------------------------------------------------------ kinematics and dynamics
     def jacobian(self, q: Sequence[float] | None = None) -> np.ndarray:
@@ -175,9 +213,7 @@ class Panda:
         return self._jacobian9(reading.q9)
 
     def _jacobian9(self, q9: list[float]) -> np.ndarray:
-        zeros = [0.0] * 9
-        jl, ja = pb.calculateJacobian(self.body, EE_LINK, [0.0, 0.0, 0.0], q9, zeros, zeros,
-                                      physicsClientId=self.client)
+        jl, ja = pb.calculateJacobian(self.body, EE_LINK, _ZERO3, q9, _ZEROS9, _ZEROS9, physicsClientId=self.client)
         return np.array(jl + ja)[:, :N_ARM]
 
     def mass_matrix(self, q: Sequence[float] | None = None) -> np.ndarray:
@@ -196,9 +232,11 @@ class Panda:
 
     def bias_torques(self, reading: "PandaReading | None" = None) -> np.ndarray:
         """(7,) gravity + Coriolis/centrifugal torques at the state of ``reading`` (default: now)."""
-        r = self.read() if reading is None else reading
-        return np.array(pb.calculateInverseDynamics(self.body, r.q9, r.dq9, [0.0] * 9,
-                                                    physicsClientId=self.client)[:N_ARM])
+        return np.array(self.bias_list(self.read() if reading is None else reading)[:N_ARM])
+
+    def bias_list(self, r: PandaReading) -> list[float]:
+        """:meth:`bias_torques` as PyBullet gives them: 9 floats, the arm's first (a tick adds them to an array)."""
+        return pb.calculateInverseDynamics(self.body, r.q9, r.dq9, _ZEROS9, physicsClientId=self.client)
 
     # ------------------------------------------------------------ actuation
     def apply_torques(self, tau: Sequence[float]) -> np.ndarray:
@@ -208,19 +246,32 @@ class Panda:
         motors on the arm joints (they otherwise brake every joint) and leaves the fingers to a
         position motor holding them at the fixed opening.
         """
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (N_ARM,):
-            raise ValueError(f"expected 7 arm torques, got shape {tau.shape}")
-        if not np.isfinite(tau).all():
-            raise ValueError(f"non-finite torque command {tau}")
+        return np.array(self.apply_torque_list(tau))
+
+    def apply_torque_list(self, tau: Sequence[float]) -> list[float]:
+        """:meth:`apply_torques`, returning the list applied (a control tick's path: no array made)."""
+        if type(tau) is list and len(tau) == N_ARM:
+            values = tau
+        else:
+            a = np.asarray(tau, dtype=float)
+            if a.shape != (N_ARM,):
+                raise ValueError(f"expected 7 arm torques, got shape {a.shape}")
+            values = a.tolist()
+        # checked and clipped on floats: cheaper than numpy on 7 values
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+            raise ValueError(f"non-finite torque command {values}")
         if not self._torque_mode:
             self._enter_torque_mode()
-        tau = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
-        self._last_torque_list = tau.tolist()
-        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=self._last_torque_list,
+        values = [m if x > m else -m if x < -m else float(x) for x, m in zip(values, TAU_MAX_LIST)]
+        self._last_torque_list = values
+        pb.setJointMotorControlArray(self.body, ARM_LIST, pb.TORQUE_CONTROL, forces=values,
                                      physicsClientId=self.client)
-        self.last_torques = tau
-        return tau
+        return values
+
+    @property
+    def last_torques(self) -> np.ndarray:
+        """(7,) the torques of the last :meth:`apply_torques` (zero before any)."""
+        return np.zeros(N_ARM) if self._last_torque_list is None else np.array(self._last_torque_list)
 
     def reapply_torques(self) -> None:
         """Command the torques of the last :meth:`apply_torques` again for the next step.
@@ -302,11 +353,10 @@ class Panda:
 
     def state_of(self, r: PandaReading, seq: int, t: float) -> RobotState:
         """The ``lfd.RobotState`` of a reading taken at sim time ``t`` (this step's: no second query)."""
-        return RobotState(t=t, seq=seq, joint_names=list(self.joint_names), q=r.q.tolist(), dq=r.dq.tolist(),
-                          tau=self.last_torques.tolist(), ee_position=r.ee_position.tolist(),
-                          ee_orientation=r.ee_orientation.tolist(),
-                          ee_linear_velocity=r.ee_linear_velocity.tolist(),
-                          ee_angular_velocity=r.ee_angular_velocity.tolist())
+        tau = self._last_torque_list
+        return RobotState(t=t, seq=seq, joint_names=list(self.joint_names), q=r.q9[:N_ARM], dq=r.dq9[:N_ARM],
+                          tau=list(_ZEROS7 if tau is None else tau), ee_position=list(r.xyz), ee_orientation=list(r.quat),
+                          ee_linear_velocity=list(r.vel), ee_angular_velocity=list(r.omega))
 
     def link_world_poses(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
         """(position, orientation xyzw) in the world of every link frame, in ``link_names`` order
@@ -371,22 +421,29 @@ class KinematicTwin:
 
 def quat_multiply(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     """Hamilton product of quaternions in (x, y, z, w) order."""
-    ax, ay, az, aw = _four(a)
-    bx, by, bz, bw = _four(b)
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
+    return np.array(quat_multiply_floats(_four(a), _four(b)))
+
+
+def quat_multiply_floats(a: tuple, b: tuple) -> tuple[float, float, float, float]:
+    """:func:`quat_multiply` on 4-tuples of floats."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
 
 
 def orientation_error(desired: Sequence[float], current: Sequence[float]) -> np.ndarray:
-    """Rotation vector (3,) that turns ``current`` into ``desired`` (world frame), the short way.
+    """Rotation vector (3,) that turns ``current`` into ``desired`` (world frame), the short way."""
+    return np.array(orientation_error_floats(_four(desired), _four(current)))
 
-    Scalar arithmetic on purpose: this runs every control tick and numpy's per-call overhead on
-    4-vectors costs more than the maths.
-    """
-    ax, ay, az, aw = _four(desired)
-    bx, by, bz, bw = _four(current)
+
+def orientation_error_floats(desired: tuple, current: tuple) -> tuple[float, float, float]:
+    """:func:`orientation_error` on 4-tuples of floats. Scalar arithmetic on purpose: this runs every
+    control tick and numpy's per-call overhead on 4-vectors costs more than the maths."""
+    ax, ay, az, aw = desired
+    bx, by, bz, bw = current
     bx, by, bz = -bx, -by, -bz
     x = aw * bx + ax * bw + ay * bz - az * by
     y = aw * by - ax * bz + ay * bw + az * bx
@@ -396,9 +453,9 @@ def orientation_error(desired: Sequence[float], current: Sequence[float]) -> np.
         x, y, z, w = -x, -y, -z, -w
     s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
-        return np.zeros(3)
+        return 0.0, 0.0, 0.0
     k = 2.0 * math.atan2(s, w) / s
-    return np.array([x * k, y * k, z * k])
+    return x * k, y * k, z * k
 
 
 def _four(v: Sequence[float]) -> tuple[float, float, float, float]:
