@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -55,11 +56,15 @@ from sim.bus.messages import (
     VelocityCommand,
 )
 from sim.bus.transport import json_encoding, query_json
+from sim.stagecpu import StageCpu
 from sim.supervisor import supervise
 
 log = logging.getLogger("serve.policy")
 
 LATENCY_WINDOW = 4096   # samples kept for the latency percentiles
+POLICY_STAGES = ("decode", "model", "encode", "put")    # the hot path's stages, thread CPU in info (µs)
+DECODE, MODEL, ENCODE, PUT = range(4)
+_ZERO3 = np.zeros(3)
 RATE_WINDOW = 1.0       # s over which the state rate is measured
 REFUSALS_KEPT = 5       # latest model refusals shown in info
 
@@ -116,24 +121,33 @@ class JsonFace:
     JSON out on ``<robot>/cmd/ee_velocity``.
 
     A face ``open``s its subscriber (feeding ``deliver``, the node's size-capped inbox) and publisher,
-    turns a queued sample into a :class:`RobotState` (``state``: raises only ``MessageError``), ``send``s a
-    command and ``describe``s itself for ``info``."""
+    turns a queued sample into a :class:`RobotState` (``state``: raises only ``MessageError``), ``encode``s a
+    command into its payload and ``put``s it (two steps, so the hot path's stages are measured apart; ``send``
+    does both) and ``describe``s itself for ``info``."""
 
     def open(self, session: zenoh.Session, keys: Keys, deliver: Callable[[Any], None]) -> list[Any]:
         self.keys = keys
+        self._encoding = json_encoding(RobotState.SCHEMA_NAME)
         self._pub = session.declare_publisher(keys.cmd_ee_velocity, encoding=json_encoding(VelocityCommand.SCHEMA_NAME),
                                               express=True, congestion_control=zenoh.CongestionControl.DROP)
         return [self._pub, session.declare_subscriber(keys.state, deliver)]
 
     def state(self, sample: zenoh.Sample, max_payload: int) -> RobotState:
-        key = str(sample.key_expr)
-        schema = _schema_of(sample)
-        if schema is not None and schema != RobotState.SCHEMA_NAME:
-            raise ForeignMessage(f"{key}: a message of schema {schema[:60]!r}")
-        return RobotState.decode(sample.payload.to_bytes(), key, max_payload)
+        encoding = sample.encoding
+        if encoding != self._encoding:         # ours (the common case) is one comparison, in zenoh
+            schema = _schema_of(sample)
+            if schema is not None and schema != RobotState.SCHEMA_NAME:
+                raise ForeignMessage(f"{sample.key_expr}: a message of schema {schema[:60]!r}")
+        return RobotState.decode(sample.payload.to_bytes(), self.keys.state, max_payload)
+
+    def encode(self, cmd: VelocityCommand) -> bytes:
+        return cmd.encode()
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
 
     def send(self, cmd: VelocityCommand) -> None:
-        self._pub.put(cmd.encode())
+        self.put(self.encode(cmd))
 
     def describe(self) -> dict:
         return {"kind": "zenoh-json", "states": self.keys.state, "commands": self.keys.cmd_ee_velocity}
@@ -163,6 +177,7 @@ class PolicyNode:
                            size_of=lambda item: 0 if item[0] == "info" else len(item[1].payload),
                            key_of=lambda item: str(item[1].key_expr))
         self._loader = ModelLoader(settings.swap, self._swap_in, self._refused)
+        self._cpu = StageCpu(POLICY_STAGES)    # sampled thread CPU of the hot path's stages
         self._stop = threading.Event()
         self.fatal: str | None = None          # why the node stopped by itself (a loop kept dying)
         self._threads: list[threading.Thread] = []
@@ -237,10 +252,11 @@ class PolicyNode:
         period = 1.0 / self.settings.watchdog_rate
         last_state = None                      # armed by the first valid state: nothing to stop before
         stale = False
+        states = self._states
         while not self._stop.is_set():
             timeout = self.settings.watchdog if not stale else period
             try:
-                item = self._states.get(timeout=timeout)
+                item = states.get(timeout=timeout)
             except queue.Empty:
                 if last_state is not None and time.monotonic() - last_state >= self.settings.watchdog:
                     if not stale:
@@ -254,12 +270,11 @@ class PolicyNode:
             if item is None:
                 return
             # every queued sample is checked (and counted); the newest valid state is answered
+            cpu = self._cpu
+            cpu.sample()
             newest = self._valid(*item)
-            while True:
-                try:
-                    item = self._states.get_nowait()
-                except queue.Empty:
-                    break
+            while len(states):                 # this thread is the only consumer: no race with the check
+                item = states.get_nowait()
                 if item is None:
                     return
                 valid = self._valid(*item)
@@ -268,28 +283,39 @@ class PolicyNode:
                         with self._lock:
                             self.stats.stale_skipped += 1
                     newest = valid
+            cpu.mark(DECODE)
             if newest is not None:
                 self._answer(*newest)
                 last_state = time.monotonic()
                 if stale:
                     stale = False
                     log.info("states back on %s", self._states_name)
+            cpu.done()
 
     def _valid(self, t_recv: float, sample: zenoh.Sample) -> tuple[float, RobotState] | None:
         state = self._valid_state(sample)
         return None if state is None else (t_recv, state)
 
     def _answer(self, t_recv: float, state: RobotState) -> None:
+        """Model, limits, encode, put: the stages of :data:`POLICY_STAGES` (decode is the caller's)."""
+        cpu = self._cpu
         model = self._model   # one read: a swap in between changes the next tick, not this one
         with np.errstate(all="ignore"):
-            v_des = np.asarray(model.velocity(np.asarray(state.ee_position)), dtype=np.float64).reshape(-1)
-        if v_des.shape != (3,) or not np.all(np.isfinite(v_des)):
-            self.drops.drop("nonfinite", f"model gave a non-finite velocity at {state.ee_position}: commanding zero")
-            v_des = np.zeros(3)
-        v = self._limiter(v_des, state.t)
-        cmd = VelocityCommand(t=state.t, seq=state.seq, linear=v.tolist(), source=self.source)
-        self.face.send(cmd)
+            v_des = model.velocity(np.array(state.ee_position))
+        if getattr(v_des, "shape", None) != (3,) or not math.isfinite(float(v_des.sum())):
+            v_des = np.asarray(v_des, dtype=np.float64).reshape(-1)
+            if v_des.shape != (3,) or not np.all(np.isfinite(v_des)):
+                self.drops.drop("nonfinite", f"model gave a non-finite velocity at {state.ee_position}: "
+                                             "commanding zero")
+                v_des = _ZERO3
+        v = self._limiter.bound(v_des, state.t)
+        cpu.mark(MODEL)
+        face = self.face
+        payload = face.encode(VelocityCommand(t=state.t, seq=state.seq, linear=list(v), source=self.source))
+        cpu.mark(ENCODE)
+        face.put(payload)
         done = time.perf_counter()
+        cpu.mark(PUT)
         self._last_answered = (state.seq, state.t)
         with self._lock:
             st = self.stats
@@ -299,14 +325,14 @@ class PolicyNode:
             st.state_times.append(time.monotonic())
 
     def _valid_state(self, sample: zenoh.Sample) -> RobotState | None:
-        key = str(sample.key_expr)
         try:
             state = self.face.state(sample, self.settings.max_payload)
         except MessageError as e:
             reason = e.reason if e.reason != "malformed" else ("nonfinite" if "finite" in str(e) else "malformed")
             return self._drop(reason, str(e))
         if state.frame_id != WORLD_FRAME:
-            return self._drop("foreign", f"{key}: a state in frame {state.frame_id[:60]!r} (expected {WORLD_FRAME!r})")
+            return self._drop("foreign", f"{sample.key_expr}: a state in frame {state.frame_id[:60]!r} "
+                                         f"(expected {WORLD_FRAME!r})")
         return state
 
     def _drop(self, kind: str, msg: str) -> None:
@@ -415,6 +441,7 @@ class PolicyNode:
                 "latency_us": None if lat is None else {
                     "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                     "max": float(lat.max()), "n": int(lat.size)},
+                "stage_cpu_us": self._cpu.summary(),
             }
         return out
 

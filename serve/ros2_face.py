@@ -23,7 +23,7 @@ import zenoh
 
 from sim.bus import ros2
 from sim.bus.messages import WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
-from sim.bus.rmw_zenoh import RosNode, check_node_name, check_topic, take
+from sim.bus.rmw_zenoh import RosNode, attachment_of, check_node_name, check_topic, decode_attachment
 
 STAMPS_KEPT = 256       # poses whose exact stamps a command (or the watchdog's zero) may echo
 
@@ -55,8 +55,10 @@ class PolicyRosFace:
 
     def __init__(self, settings: PolicyRosSettings, robot: str):
         self.settings = settings.resolved(robot)
-        self._stamps: dict[int, Any] = {}          # attachment sequence number -> the pose's stamp
+        self._stamps: dict[int, tuple[int, int]] = {}    # attachment sequence number -> the pose's (sec, nanosec)
         self._order: deque = deque()
+        self._where = f"ros2:{self.settings.pose_topic}"
+        self._twist = ros2.StampedCdr(6, self.settings.frame)      # the commands' fixed CDR layout
 
     def open(self, session: zenoh.Session, keys: Keys, deliver: Callable[[Any], None]) -> list[Any]:
         s = self.settings
@@ -69,31 +71,34 @@ class PolicyRosFace:
         self.node.close()
 
     def state(self, sample: zenoh.Sample, max_payload: int) -> RobotState:
-        """One untrusted pose -> the state the policy answers; raises only ``MessageError``."""
+        """One untrusted pose -> the state the policy answers; raises only ``MessageError``. The CDR is read
+        in its fixed layout (:func:`sim.bus.ros2.read_stamped`), no message object made."""
         s = self.settings
-        where = f"ros2:{s.pose_topic}"
-        msg, att = take(sample, ros2.POSE_STAMPED, where, max_payload)
-        try:
-            if msg.header.frame_id != s.frame:
-                raise ForeignMessage(f"a pose in frame {msg.header.frame_id[:60]!r} (expected {s.frame!r})")
-            if att.sequence < 0:
-                raise MessageError(f"attachment sequence number {att.sequence} < 0")
-            t = ros2.seconds(msg.header.stamp, "header.stamp")
-            position = ros2.vec3(msg.pose.position, "pose.position")
-            orientation = ros2.quat(msg.pose.orientation, "pose.orientation")
-        except MessageError as e:
-            raise type(e)(f"{where}: {e}") from None
-        self._stamps[att.sequence] = msg.header.stamp
+        where = self._where
+        att = decode_attachment(attachment_of(sample), where)
+        stamp, frame, v = ros2.read_stamped(sample.payload.to_bytes(), 7, ros2.POSE_STAMPED, where, max_payload)
+        if frame != s.frame:
+            raise ForeignMessage(f"{where}: a pose in frame {frame[:60]!r} (expected {s.frame!r})")
+        if att.sequence < 0:
+            raise MessageError(f"{where}: attachment sequence number {att.sequence} < 0")
+        self._stamps[att.sequence] = stamp
         self._order.append(att.sequence)
         if len(self._order) > STAMPS_KEPT:
             self._stamps.pop(self._order.popleft(), None)
-        return RobotState(t=t, seq=att.sequence, joint_names=[], q=[], dq=[], tau=[], ee_position=position,
-                          ee_orientation=orientation, ee_linear_velocity=[0.0, 0.0, 0.0],
+        return RobotState(t=stamp[0] + stamp[1] * 1e-9, seq=att.sequence, joint_names=[], q=[], dq=[], tau=[],
+                          ee_position=list(v[:3]), ee_orientation=list(v[3:]), ee_linear_velocity=[0.0, 0.0, 0.0],
                           ee_angular_velocity=[0.0, 0.0, 0.0], frame_id=WORLD_FRAME)
 
+    def encode(self, cmd: VelocityCommand) -> bytes:
+        """The TwistStamped answering ``cmd``'s pose: its exact stamp when it is one we took, else ``cmd.t``."""
+        sec, nsec = self._stamps.get(cmd.seq) or ros2.stamp_of(cmd.t)
+        return self._twist.encode(sec, nsec, (*cmd.linear, *cmd.angular))
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put_cdr(payload)
+
     def send(self, cmd: VelocityCommand) -> None:
-        self._pub.put(ros2.twist_stamped(cmd.t, self.settings.frame, cmd.linear, cmd.angular,
-                                         stamp=self._stamps.get(cmd.seq)))
+        self.put(self.encode(cmd))
 
     def describe(self) -> dict:
         s = self.settings

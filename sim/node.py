@@ -76,6 +76,8 @@ log = logging.getLogger("sim.node")
 ANSWER_HORIZON = 1024        # ticks an answer may take before its state counts as lost
 LATENCY_WINDOW = 1 << 16     # latest latencies kept for the percentiles
 _ZERO3 = (0.0, 0.0, 0.0)
+TICK_STAGES = ("publish", "control", "physics", "log")     # what tick_cpu_us reports (see RobotNode.run)
+PUBLISH, CONTROL, PHYSICS, LOG = range(4)
 _NO_FORCE = np.zeros(3)
 _NO_FORCE.flags.writeable = False
 
@@ -355,7 +357,7 @@ class RobotNode:
         book = _Book()
         rows = (None if s.tick_log is None else
                 _RowQueue(TickLogWriter(s.tick_log, {"settings": {k_: str(v_) for k_, v_ in vars(s).items()}}), book))
-        cpu = StageCpu(("publish", "control", "physics", "log"))
+        cpu = StageCpu(TICK_STAGES)
         latest: _Command | None = None
         holding = False
         pushing = False
@@ -363,6 +365,7 @@ class RobotNode:
         force = _NO_FORCE
         n_ticks = None if s.duration is None else int(round(s.duration / s.dt))
         panda, world, controller, limiter = self.panda, self.world, self.controller, self.limiter
+        scheduled = bool(self.pushes.pushes)
         try:
             if s.lockstep:
                 self._wait_for_subscriber(state_pub, stop, faces)
@@ -380,18 +383,20 @@ class RobotNode:
                 state_pub.put(payload)
                 for face in faces:
                     face.on_tick(state, force)
-                cpu.mark()
+                cpu.mark(PUBLISH)
                 if s.lockstep:
                     latest, ok = self._wait_answer(state_pub, payload, seq, latest, book)
                     if not ok:
                         self.stats["timeouts"] += 1
-                    cpu.mark(skip=True)
+                    cpu.mark(None)
                 else:
                     pacer.wait()
-                    cpu.mark(skip=True)
+                    cpu.mark(None)
                     latest = self._newest(latest, book)
                     if not book.answered(seq) and s.answer_grace > 0:
+                        cpu.mark(CONTROL)
                         latest = self._await_answer(seq, latest, book, pacer.next + s.answer_grace)
+                        cpu.mark(None)          # waiting (and the wake-up's cost) is no stage's work
                     if not book.answered(seq):
                         self.stats["late"] += 1   # this tick goes on without the answer to its state
                 # too old (or none yet)? hold still where the arm is
@@ -413,10 +418,13 @@ class RobotNode:
                     w = limiter.angular_bound(latest.cmd.angular)
                 if len(self._push_inbox):
                     self._take_pushes()
-                force = self.pushes.force_at(world.t)
-                if self.live_pushes:
-                    force = force + self.live_pushes.force_at(world.t)
-                active = bool(force.any())
+                if scheduled or self.live_pushes:
+                    force = self.pushes.force_at(world.t)
+                    if self.live_pushes:
+                        force = force + self.live_pushes.force_at(world.t)
+                    active = bool(force.any())
+                else:
+                    force, active = _NO_FORCE, False
                 if active:
                     push_label = ",".join(p.label for p in self.pushes.active(world.t)
                                           + self.live_pushes.active(world.t))
@@ -427,18 +435,18 @@ class RobotNode:
                 panda.apply_torque_list(self._teacher.torques(reading) if self.teaching else
                                         controller.torque_list(v, s.dt, w, reading))
                 if active:
-                    panda.apply_external_force(force, reading.ee_position)
-                cpu.mark()
-                t_pub, position = state.t, reading.ee_position
+                    panda.apply_external_force(force, reading.xyz)
+                cpu.mark(CONTROL)
+                t_pub, position = state.t, reading.xyz
                 world.step()
                 seq += 1
                 reading = panda.read()
                 state = panda.state_of(reading, seq, world.t)
-                cpu.mark()
+                cpu.mark(PHYSICS)
                 if rows is not None:
                     rows.add(seq - 1, (t_pub, sent_wall, hold, -1 if latest is None else latest.cmd.seq,
                                        age, position, v, force))
-                cpu.mark()
+                cpu.mark(LOG)
                 cpu.done()
                 self.stats["ticks"] = seq
             if not s.lockstep:

@@ -140,3 +140,82 @@ def test_names_and_domains_rmw_zenoh_cannot_carry_are_refused(monkeypatch):
         with pytest.raises(rz.Ros2SetupError):
             rz.domain_id(bad)
     assert np.isfinite(ros2.MAX_ABS)
+
+
+def test_fixed_layouts_write_rosbags_bytes_and_read_what_rosbags_reads():
+    """The hot messages' fixed CDR layouts against rosbags (an independent CDR implementation): the same
+    bytes for any values, frame ids and joint names (the alignment depends on their lengths), and the same
+    values read back; the attachment against zenoh-ext's own serializer."""
+    import zenoh.ext as zext
+
+    T = ros2.TYPESTORE.types
+    rng = np.random.default_rng(0)
+
+    def header(sec, nsec, frame):
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=frame)
+
+    def vec(v):
+        return T["geometry_msgs/msg/Vector3"](x=v[0], y=v[1], z=v[2])
+
+    for frame in ("", "w", "world", "abcdefg", "panda_link0", "ümlaut"):
+        sec, nsec = int(rng.integers(0, 2**31)), int(rng.integers(0, 10**9))
+        v = rng.normal(size=7).tolist()
+        pose = T[ros2.POSE_STAMPED](header=header(sec, nsec, frame), pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=v[0], y=v[1], z=v[2]),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=v[3], y=v[4], z=v[5], w=v[6])))
+        raw = ros2.encode(pose, ros2.POSE_STAMPED)
+        assert ros2.StampedCdr(7, frame).encode(sec, nsec, v) == raw
+        assert ros2.read_stamped(raw, 7, ros2.POSE_STAMPED, "k") == ((sec, nsec), frame, tuple(v))
+        big = bytes(ros2.TYPESTORE.serialize_cdr(pose, ros2.POSE_STAMPED, little_endian=False))
+        assert ros2.read_stamped(big, 7, ros2.POSE_STAMPED, "k") == ((sec, nsec), frame, tuple(v))
+        tw = T[ros2.TWIST_STAMPED](header=header(sec, nsec, frame), twist=T[ros2.TWIST](linear=vec(v), angular=vec(v[3:])))
+        assert ros2.StampedCdr(6, frame).encode(sec, nsec, v[:6]) == ros2.encode(tw, ros2.TWIST_STAMPED)
+        wr = T[ros2.WRENCH_STAMPED](header=header(sec, nsec, frame), wrench=T["geometry_msgs/msg/Wrench"](
+            force=vec(v), torque=vec(v[3:])))
+        assert ros2.StampedCdr(6, frame).encode(sec, nsec, v[:6]) == ros2.encode(wr, ros2.WRENCH_STAMPED)
+        tf = ros2.tf_message([T[ros2.TRANSFORM_STAMPED](header=header(sec, nsec, frame), child_frame_id=frame + "_c",
+                                                        transform=T["geometry_msgs/msg/Transform"](
+                                                            translation=vec(v), rotation=pose.pose.orientation))])
+        assert ros2.TransformCdr(frame, frame + "_c").encode(sec, nsec, v[:3], v[3:]) == ros2.encode(tf, ros2.TF_MESSAGE)
+        for names in (["a"], [f"panda_joint{i}" for i in range(1, 8)], ["ab", "c", "defgh"]):
+            q, dq, tau = (rng.normal(size=len(names)).tolist() for _ in range(3))
+            js = ros2.joint_state(0.0, names, q, dq, tau, frame)
+            js.header = header(sec, nsec, frame)
+            assert ros2.JointStateCdr(names, frame).encode(sec, nsec, q, dq, tau) == ros2.encode(js, ros2.JOINT_STATE)
+        clock = T[ros2.CLOCK](clock=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec))
+        assert ros2.clock_cdr(sec, nsec) == ros2.encode(clock, ros2.CLOCK)
+    twist = ros2.encode(ros2.twist([0.1, 0.2, 0.3], [0.4, 0.5, 0.6]), ros2.TWIST)
+    assert ros2.read_doubles(twist, 6, ros2.TWIST, "k") == (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+    for seq, ts in ((1, 0), (2**62, 1_700_000_000_123_456_789), (-5, -1)):
+        gid = rng.bytes(16)
+        raw = zext.z_serialize((zext.Int64(seq), zext.Int64(ts), gid)).to_bytes()
+        assert rz.encode_attachment(seq, ts, gid) == raw
+        assert rz.decode_attachment(raw, "k") == rz.Attachment(seq, ts, gid)
+
+
+def test_fixed_layout_readers_refuse_hostile_cdr_with_their_own_error_only():
+    """Every hostile payload, truncation and padding of a valid pose: Ros2MessageError or the values rosbags
+    reads; NaN, huge values and negative stamps refused like the object readers do."""
+    good = ros2.encode(ros2.pose_stamped(5.0, "world", [0.5, 0.0, 0.3], [1, 0, 0, 0]), ros2.POSE_STAMPED)
+    cases = [p for _, p in generic(big=False)]
+    cases += [good[:k] for k in range(len(good))] + [good + b"\0" * k for k in range(1, 12)]
+    cases += [good[:12] + b"\xff\xff\xff\xff" + good[16:], good[:12] + b"\0\0\0\0" + good[16:],
+              good[:21] + b"x" + good[22:],                   # no NUL at the end of the frame id
+              good[:16] + b"\xff\xfe" + good[18:]]            # not UTF-8
+    for payload in cases:
+        try:
+            ours = ros2.read_stamped(payload, 7, ros2.POSE_STAMPED, "0/pose")
+        except ros2.Ros2MessageError as e:                   # anything else fails the test
+            assert str(e).startswith("0/pose: ") and "\n" not in str(e)
+            continue
+        theirs = ros2.decode(payload, ros2.POSE_STAMPED, "k")    # what we accept, rosbags reads the same
+        assert ours[1] == theirs.header.frame_id and ours[2][:3] == tuple(ros2.vec3(theirs.pose.position, "p"))
+    for bad in ([math.nan, 0, 0.3], [0.5, math.inf, 0.3], [1e300, 0, 0]):
+        raw = ros2.encode(ros2.pose_stamped(5.0, "world", bad, [1, 0, 0, 0]), ros2.POSE_STAMPED)
+        with pytest.raises(ros2.Ros2MessageError, match="non-finite or out-of-range"):
+            ros2.read_stamped(raw, 7, ros2.POSE_STAMPED, "k")
+    negative = ros2.StampedCdr(7, "world").encode(-1, 0, [0.0] * 7)
+    with pytest.raises(ros2.Ros2MessageError, match="not a time"):
+        ros2.read_stamped(negative, 7, ros2.POSE_STAMPED, "k")
+    with pytest.raises(ros2.Ros2MessageError, match="exceeds"):
+        ros2.read_stamped(good, 7, ros2.POSE_STAMPED, "k", max_bytes=10)

@@ -23,14 +23,16 @@ encoding ``application/cdr`` (rmw_zenoh none), accepts samples without an attach
 them), and gives every publisher and subscriber a node token of its own from a node counter separate
 from the entity counter (rmw_zenoh: one node token, one counter). None of these stops the two talking.
 
-The attachment is written and read with ``zenoh.ext`` (zenoh's own serializer), the GID hashed by
-``xxhash``, CDR and type hashes come from :mod:`sim.bus.ros2` (rosbags). :class:`RosNode` is one ROS 2 node on
-an open zenoh session; its publishers and subscribers are plain zenoh ones on the keys above.
+The attachment is packed in zenoh-ext's serializer layout with ``struct`` (one call per sample; the tests
+check it against ``zenoh.ext``), the GID hashed by ``xxhash``, CDR and type hashes come from
+:mod:`sim.bus.ros2` (rosbags, and its fixed layouts for the hot messages). :class:`RosNode` is one ROS 2
+node on an open zenoh session; its publishers and subscribers are plain zenoh ones on the keys above.
 """
 
 from __future__ import annotations
 
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -38,7 +40,6 @@ from typing import Any, Callable
 
 import xxhash
 import zenoh
-import zenoh.ext as zext
 
 from sim.bus import ros2
 from sim.bus.messages import MessageError
@@ -139,8 +140,13 @@ def gid_of(token: str) -> bytes:
     return xxhash.xxh3_128_intdigest(token.encode()).to_bytes(GID_BYTES, "little")
 
 
+_ATTACHMENT = struct.Struct("<qqB16s")     # what zenoh-ext writes for (Int64, Int64, 16 bytes): LEB128 length 16
+
+
 def encode_attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
-    return zext.z_serialize((zext.Int64(sequence), zext.Int64(timestamp_ns), bytes(gid))).to_bytes()
+    """The 33 bytes zenoh-ext's serializer writes for ``(Int64(sequence), Int64(timestamp_ns), gid)`` (the
+    tests check it against ``zenoh.ext.z_serialize``), packed without it: one struct call per sample."""
+    return _ATTACHMENT.pack(sequence, timestamp_ns, GID_BYTES, gid)
 
 
 @dataclass(frozen=True)
@@ -156,13 +162,10 @@ def decode_attachment(raw: bytes | None, where: str) -> Attachment:
         raise AttachmentError(f"{where}: a sample without the rmw_zenoh attachment")
     if len(raw) != ATTACHMENT_BYTES:
         raise AttachmentError(f"{where}: attachment of {len(raw)} bytes, rmw_zenoh's has {ATTACHMENT_BYTES}")
-    try:
-        seq, stamp, gid = zext.z_deserialize(tuple[zext.Int64, zext.Int64, bytes], zenoh.ZBytes(raw))
-    except Exception:  # zenoh's ZDeserializeError, or a length that does not add up
-        raise AttachmentError(f"{where}: attachment is not rmw_zenoh's (sequence, timestamp, gid)") from None
-    if len(gid) != GID_BYTES:
-        raise AttachmentError(f"{where}: attachment gid of {len(gid)} bytes, expected {GID_BYTES}")
-    return Attachment(int(seq), int(stamp), bytes(gid))
+    seq, stamp, n, gid = _ATTACHMENT.unpack(raw)
+    if n != GID_BYTES:        # zenoh-ext's length prefix of the gid bytes (LEB128 16: one byte)
+        raise AttachmentError(f"{where}: attachment gid of {n} bytes, expected {GID_BYTES}")
+    return Attachment(seq, stamp, gid)
 
 
 def attachment_of(sample: zenoh.Sample) -> bytes | None:

@@ -14,6 +14,7 @@ sane magnitude (:data:`MAX_ABS`) and stamps a ``builtin_interfaces/Time`` can ho
 from __future__ import annotations
 
 import math
+import struct
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -203,3 +204,211 @@ def seconds(stamp: Any, where: str) -> float:
 def stamp_key(stamp: Any) -> tuple[int, int]:
     """The exact (sec, nanosec) of a stamp: what answers are matched by (no float rounding)."""
     return int(stamp.sec), int(stamp.nanosec)
+
+
+# ---------------------------------------------------------------- fixed layouts: the hot messages, no objects
+# The messages a 1 kHz loop sends and reads have a CDR layout that is fixed once their strings (frame ids,
+# joint names) are: everything but the stamp and the float64 fields is the same bytes every time. A layout
+# is built once (alignment computed here, relative to the body after the 4-byte encapsulation header, as
+# CDR wants) and a message is one ``struct.pack``: ~1 µs instead of rosbags' ~14 µs with message objects.
+# Reading one is a bounds check and one ``unpack_from``. rosbags stays the reference and the fallback
+# (a big-endian payload); the tests check that both agree byte for byte, and on every hostile payload.
+ENCAPSULATION = b"\x00\x01\x00\x00"      # CDR, little endian
+
+
+class _Layout:
+    """A message's ``struct`` format, built field by field: constant bytes (zero padding included) gather
+    into chunks, which the format holds as ``s`` fields between the value fields."""
+
+    def __init__(self) -> None:
+        self.fmt, self.pos, self.chunks, self._pending = ["<4s"], 0, [], bytearray()
+
+    def pad(self, k: int) -> None:
+        self._pending += b"\0" * ((-self.pos) % k)
+        self.pos += (-self.pos) % k
+
+    def const(self, data: bytes, align: int = 1) -> None:
+        self.pad(align)
+        self._pending += data
+        self.pos += len(data)
+
+    def string(self, text: str) -> None:
+        raw = text.encode() + b"\0"
+        self.const(struct.pack("<I", len(raw)) + raw, 4)
+
+    def values(self, code: str, size: int, count: int = 1) -> None:
+        self.pad(size)
+        self._flush()
+        self.fmt.append(f"{count}{code}")
+        self.pos += size * count
+
+    def _flush(self) -> None:
+        if self._pending:
+            self.fmt.append(f"{len(self._pending)}s")
+            self.chunks.append(bytes(self._pending))
+            self._pending = bytearray()
+
+    def struct(self) -> struct.Struct:
+        self._flush()
+        return struct.Struct("".join(self.fmt))
+
+
+class StampedCdr:
+    """A std_msgs/Header and then ``n`` float64 fields only: PoseStamped (7: position, orientation x y z w),
+    TwistStamped and WrenchStamped (6), in frame ``frame_id``."""
+
+    def __init__(self, n: int, frame_id: str):
+        lay = _Layout()
+        lay.values("i", 4)
+        lay.values("I", 4)
+        lay.string(frame_id)
+        lay.values("d", 8, n)
+        self._s = lay.struct()
+        (self._frame,) = lay.chunks
+        self.size = self._s.size
+
+    def encode(self, sec: int, nsec: int, values) -> bytes:
+        return self._s.pack(ENCAPSULATION, sec, nsec, self._frame, *values)
+
+
+class JointStateCdr:
+    """sensor_msgs/JointState with fixed joint ``names`` (and as many positions, velocities, efforts)."""
+
+    def __init__(self, names: list[str], frame_id: str = ""):
+        lay = _Layout()
+        lay.values("i", 4)
+        lay.values("I", 4)
+        lay.string(frame_id)
+        n = len(names)
+        lay.const(struct.pack("<I", n), 4)
+        for name in names:
+            lay.string(name)
+        for _ in range(3):                    # position, velocity, effort: sequence<float64>
+            lay.const(struct.pack("<I", n), 4)
+            lay.values("d", 8, n)
+        self._s = lay.struct()
+        self._head, self._mid, self._mid2 = lay.chunks
+
+    def encode(self, sec: int, nsec: int, q, dq, tau) -> bytes:
+        return self._s.pack(ENCAPSULATION, sec, nsec, self._head, *q, self._mid, *dq, self._mid2, *tau)
+
+
+class TransformCdr:
+    """tf2_msgs/TFMessage holding one geometry_msgs/TransformStamped ``parent`` -> ``child``."""
+
+    def __init__(self, parent: str, child: str):
+        lay = _Layout()
+        lay.const(struct.pack("<I", 1))       # sequence of one transform
+        lay.values("i", 4)
+        lay.values("I", 4)
+        lay.string(parent)
+        lay.string(child)
+        lay.values("d", 8, 7)
+        self._s = lay.struct()
+        self._count, self._names = lay.chunks
+
+    def encode(self, sec: int, nsec: int, translation, rotation) -> bytes:
+        return self._s.pack(ENCAPSULATION, self._count, sec, nsec, self._names, *translation, *rotation)
+
+
+_CLOCK = struct.Struct("<4siI")
+
+
+def clock_cdr(sec: int, nsec: int) -> bytes:
+    """rosgraph_msgs/Clock."""
+    return _CLOCK.pack(ENCAPSULATION, sec, nsec)
+
+
+def stamp_of(t: float) -> tuple[int, int]:
+    """Seconds (>= 0) -> (sec, nanosec), as :func:`time_msg`."""
+    sec = int(t)
+    nsec = int(round((t - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        sec, nsec = sec + 1, nsec - 1_000_000_000
+    return sec, nsec
+
+
+_HEAD = struct.Struct("<iII")
+
+
+def read_stamped(payload: bytes, n: int, typename: str, where: str,
+                 max_bytes: int = MAX_PAYLOAD_BYTES) -> tuple[tuple[int, int], str, tuple[float, ...]]:
+    """Untrusted CDR of a Header + ``n`` float64 message (see :class:`StampedCdr`) -> ((sec, nanosec),
+    frame_id, values), the values finite and within :data:`MAX_ABS`, the stamp a time >= 0. Raises only
+    :class:`Ros2MessageError`. A big-endian payload goes through rosbags."""
+    size = len(payload)
+    if size > max_bytes:
+        raise Ros2MessageError(f"{where}: payload of {size} bytes exceeds the {max_bytes}-byte cap")
+    if payload[:4] != ENCAPSULATION:
+        return _read_stamped_slow(payload, n, typename, where, max_bytes)
+    if size < 16:
+        raise Ros2MessageError(f"{where}: not a valid CDR {typename} ({size} bytes)")
+    sec, nsec, slen = _HEAD.unpack_from(payload, 4)
+    end = 16 + slen
+    if slen == 0 or end > size or payload[end - 1] != 0:
+        raise Ros2MessageError(f"{where}: not a valid CDR {typename} (header.frame_id)")
+    try:
+        frame = payload[16:end - 1].decode()
+    except UnicodeDecodeError:
+        raise Ros2MessageError(f"{where}: header.frame_id is not UTF-8") from None
+    off = end + (-(end - 4)) % 8
+    need = off + 8 * n
+    if not need <= size <= need + 3:           # CDR may pad the end to 4 bytes
+        raise Ros2MessageError(f"{where}: not a valid CDR {typename} ({size} bytes, expected {need})")
+    values = _doubles(n).unpack_from(payload, off)
+    _check(sec, nsec, values, where)
+    return (sec, nsec), frame, values
+
+
+def read_doubles(payload: bytes, n: int, typename: str, where: str,
+                 max_bytes: int = MAX_PAYLOAD_BYTES) -> tuple[float, ...]:
+    """Untrusted CDR of a message of ``n`` float64 fields only (geometry_msgs/Twist: 6), checked as above."""
+    size = len(payload)
+    if size > max_bytes:
+        raise Ros2MessageError(f"{where}: payload of {size} bytes exceeds the {max_bytes}-byte cap")
+    if payload[:4] != ENCAPSULATION:
+        msg = decode(payload, typename, where, max_bytes)
+        values = _flat_values(msg, typename)
+    else:
+        need = 4 + 8 * n
+        if not need <= size <= need + 3:
+            raise Ros2MessageError(f"{where}: not a valid CDR {typename} ({size} bytes, expected {need})")
+        values = _doubles(n).unpack_from(payload, 4)
+    _check(0, 0, values, where)
+    return values
+
+
+@lru_cache(maxsize=None)
+def _doubles(n: int) -> struct.Struct:
+    return struct.Struct(f"<{n}d")
+
+
+def _check(sec: int, nsec: int, values: tuple[float, ...], where: str) -> None:
+    if not (0 <= sec < _INT32 and 0 <= nsec < 1_000_000_000):
+        raise Ros2MessageError(f"{where}: stamp {sec} s {nsec} ns is not a time >= 0")
+    if not (math.isfinite(sum(values)) and max(map(abs, values)) <= MAX_ABS):
+        raise Ros2MessageError(f"{where}: a non-finite or out-of-range value")
+
+
+def _flat_values(msg: Any, typename: str) -> tuple[float, ...]:
+    """The float64 fields of a decoded message of a fixed layout, in CDR order."""
+    if typename == POSE_STAMPED:
+        p, o = msg.pose.position, msg.pose.orientation
+        return p.x, p.y, p.z, o.x, o.y, o.z, o.w
+    if typename == TWIST_STAMPED:
+        msg = msg.twist
+    elif typename == WRENCH_STAMPED:
+        w = msg.wrench
+        return w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z
+    return msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x, msg.angular.y, msg.angular.z
+
+
+def _read_stamped_slow(payload: bytes, n: int, typename: str, where: str,
+                       max_bytes: int) -> tuple[tuple[int, int], str, tuple[float, ...]]:
+    msg = decode(payload, typename, where, max_bytes)
+    values = tuple(float(v) for v in _flat_values(msg, typename))
+    if len(values) != n:
+        raise Ros2MessageError(f"{where}: not a {typename}")
+    stamp = msg.header.stamp
+    _check(int(stamp.sec), int(stamp.nanosec), values, where)
+    return (int(stamp.sec), int(stamp.nanosec)), msg.header.frame_id, values

@@ -45,7 +45,7 @@ import zenoh
 from sim.bus import ros2
 from sim.bus.boundary import DropLog, Inbox
 from sim.bus.messages import EE_FRAME, WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
-from sim.bus.rmw_zenoh import Qos, RosNode, check_node_name, take
+from sim.bus.rmw_zenoh import Qos, RosNode, attachment_of, check_node_name, decode_attachment
 from sim.bus.transport import json_encoding
 from sim.supervisor import supervise
 
@@ -100,7 +100,7 @@ class RobotRosFace:
         self.fatal: str | None = None
         self.counts = {"published": 0, "commands": {}, "reissued": 0}
         self.node: RosNode | None = None
-        self._messages: _StateMessages | None = None     # the publish thread's own
+        self._messages: _StateCdr | None = None          # the publish thread's own
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, on_fatal: Any = None) -> "RobotRosFace":
@@ -183,20 +183,19 @@ class RobotRosFace:
 
     def _send(self, state: RobotState, force: np.ndarray) -> None:
         m = self._messages
-        if m is None or len(m.joints.name) != len(state.joint_names):
-            m = self._messages = _StateMessages(state.joint_names)
-        m.fill(state, force)
-        stamp = ros2.stamp_key(m.stamp)
+        if m is None or m.joint_names != state.joint_names:
+            m = self._messages = _StateCdr(list(state.joint_names))
+        stamp = ros2.stamp_of(state.t)
         self._answers[stamp] = (state.seq, state.t)
         self._answer_order.append(stamp)
         if len(self._answer_order) > ANSWERABLE:
             self._answers.pop(self._answer_order.popleft(), None)
-        for i, (name, message) in enumerate(m.by_topic):
+        for i, (name, payload) in enumerate(m.encode(stamp, state, force)):
             if i and not self.every_tick:
                 # encoding holds the GIL: short slices, so the robot's tick and its zenoh callbacks are not held
                 # up by a whole burst (lockstep: the tick waits for us anyway)
                 time.sleep(YIELD_S)
-            self._pubs[name].put(message)
+            self._pubs[name].put_cdr(payload)
         self.counts["published"] += 1
 
     def _reissue(self) -> None:
@@ -227,29 +226,29 @@ class RobotRosFace:
                 self._last_reissue = time.monotonic()
 
     def _command(self, name: str, sample: zenoh.Sample) -> VelocityCommand | None:
-        """One untrusted ROS command -> the robot's command, or None (dropped, counted, logged)."""
+        """One untrusted ROS command -> the robot's command, or None (dropped, counted, logged). The CDR is
+        read in its fixed layout (:mod:`sim.bus.ros2`), values range-checked there."""
         topic = self.topics[name]
         where = f"ros2:{topic}"
+        max_bytes = self._inbox.max_bytes
         try:
+            decode_attachment(attachment_of(sample), where)
+            payload = sample.payload.to_bytes()
             if name == "cmd_vel":
-                msg, _ = take(sample, ros2.TWIST, where, self._inbox.max_bytes)
-                linear, angular = ros2.vec3(msg.linear, "linear"), ros2.vec3(msg.angular, "angular")
+                v = ros2.read_doubles(payload, 6, ros2.TWIST, where, max_bytes)
                 seq, t = self._next_other(), self._now()
             else:
-                msg, _ = take(sample, ros2.TWIST_STAMPED, where, self._inbox.max_bytes)
-                frame = msg.header.frame_id
+                stamp, frame, v = ros2.read_stamped(payload, 6, ros2.TWIST_STAMPED, where, max_bytes)
                 if frame not in ("", WORLD_FRAME):
                     raise ForeignMessage(f"a twist in frame {frame[:60]!r}; this robot takes end-effector "
                                          f"twists in {WORLD_FRAME!r}")
-                ros2.seconds(msg.header.stamp, "header.stamp")
-                linear, angular = ros2.vec3(msg.twist.linear, "twist.linear"), ros2.vec3(msg.twist.angular,
-                                                                                         "twist.angular")
-                answer = self._answers.get(ros2.stamp_key(msg.header.stamp))
+                answer = self._answers.get(stamp)
                 seq, t = answer if answer is not None else (self._next_other(), self._now())
         except MessageError as e:
             self.drops.drop(e.reason, str(e) if str(e).startswith(where) else f"{where}: {e}")
             return None
-        return VelocityCommand(t=t, seq=seq, linear=linear, angular=angular, source=where, frame_id=WORLD_FRAME)
+        return VelocityCommand(t=t, seq=seq, linear=list(v[:3]), angular=list(v[3:]), source=where,
+                               frame_id=WORLD_FRAME)
 
     def _put(self, cmd: VelocityCommand) -> None:
         self._cmd_pub.put(cmd.encode())
@@ -267,39 +266,29 @@ class RobotRosFace:
                 "rate_hz": None if self.every_tick else self.settings.rate, **self.counts, "fatal": self.fatal}
 
 
-class _StateMessages:
-    """The six messages of a state, built once and refilled in place (building them costs twice what encoding
-    does); all headers share one stamp. Used by the publish thread only, encoded before the next refill."""
+class _StateCdr:
+    """The six messages of a state in their fixed CDR layouts (:mod:`sim.bus.ros2`): a state is six
+    ``struct.pack`` calls, all headers on one stamp. Used by the publish thread only."""
 
     def __init__(self, joint_names: list[str]):
-        zero3, unit_q = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
-        n = len(joint_names)
-        self.pose = ros2.pose_stamped(0.0, WORLD_FRAME, zero3, unit_q)
-        self.stamp = self.pose.header.stamp
-        self.tf = ros2.tf_message([ros2.transform_stamped(0.0, WORLD_FRAME, EE_FRAME, zero3, unit_q)])
-        self.joints = ros2.joint_state(0.0, joint_names, np.zeros(n), np.zeros(n), np.zeros(n))
-        self.twist = ros2.twist_stamped(0.0, WORLD_FRAME, zero3, zero3)
-        self.wrench = ros2.wrench_stamped(0.0, WORLD_FRAME, zero3, zero3)
-        self.clock = ros2.clock(0.0)
-        for msg in (self.tf.transforms[0], self.joints, self.twist, self.wrench):
-            msg.header.stamp = self.stamp
-        self.clock.clock = self.stamp
-        # the pose first: a policy answering it waits the least
-        self.by_topic = (("ee_pose", self.pose), ("tf", self.tf), ("joint_states", self.joints),
-                         ("ee_twist", self.twist), ("wrench", self.wrench), ("clock", self.clock))
+        self.joint_names = joint_names
+        self.pose = ros2.StampedCdr(7, WORLD_FRAME)
+        self.tf = ros2.TransformCdr(WORLD_FRAME, EE_FRAME)
+        self.joints = ros2.JointStateCdr(joint_names)
+        self.twist = ros2.StampedCdr(6, WORLD_FRAME)
+        self.wrench = ros2.StampedCdr(6, WORLD_FRAME)
 
-    def fill(self, state: RobotState, force: np.ndarray) -> None:
-        ros2.set_time(self.stamp, state.t)
-        ros2.set_xyz(self.pose.pose.position, state.ee_position)
-        ros2.set_xyz(self.pose.pose.orientation, state.ee_orientation)
-        tr = self.tf.transforms[0].transform
-        ros2.set_xyz(tr.translation, state.ee_position)
-        ros2.set_xyz(tr.rotation, state.ee_orientation)
-        j = self.joints
-        j.position, j.velocity, j.effort = (np.asarray(v, dtype=np.float64) for v in (state.q, state.dq, state.tau))
-        ros2.set_xyz(self.twist.twist.linear, state.ee_linear_velocity)
-        ros2.set_xyz(self.twist.twist.angular, state.ee_angular_velocity)
-        ros2.set_xyz(self.wrench.wrench.force, force)
+    def encode(self, stamp: tuple[int, int], state: RobotState, force) -> list[tuple[str, bytes]]:
+        """(topic name, CDR) in publishing order: the pose first, a policy answering it waits the least."""
+        sec, nsec = stamp
+        p, o = state.ee_position, state.ee_orientation
+        return [("ee_pose", self.pose.encode(sec, nsec, (*p, *o))),
+                ("tf", self.tf.encode(sec, nsec, p, o)),
+                ("joint_states", self.joints.encode(sec, nsec, state.q, state.dq, state.tau)),
+                ("ee_twist", self.twist.encode(sec, nsec, (*state.ee_linear_velocity, *state.ee_angular_velocity))),
+                ("wrench", self.wrench.encode(sec, nsec, (float(force[0]), float(force[1]), float(force[2]),
+                                                          0.0, 0.0, 0.0))),
+                ("clock", ros2.clock_cdr(sec, nsec))]
 
 
 def robot_ros_face(settings: Ros2Settings) -> Callable:
