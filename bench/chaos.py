@@ -44,6 +44,7 @@ ROBOT = "panda"
 TARGET = np.array([0.5, 0.0, 0.3])
 START = TARGET + np.array([0.06, -0.06, 0.03])
 POLICY_SOURCE = "chaos-policy"
+LIMIT = 0.25                   # m/s: the robot's default speed limit (sim.bus.limits)
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "access-control"
 
 
@@ -327,14 +328,20 @@ def _speed(d) -> np.ndarray:
     return np.linalg.norm(x[20:] - x[:-20], axis=1) / 0.02
 
 
-def _intrude(session, seconds: float = 2.0, source: str = "intruder") -> tuple[float, float]:
-    """Publish a well-formed 10 m/s command at ~1 kHz for ``seconds``; returns (start, end) wall times."""
+def _intrude(session, seconds: float = 2.0, source: str = "intruder", stall: tuple[float, float] | None = None,
+            linear: tuple[float, float, float] = (10.0, 0.0, 0.0)) -> tuple[float, float]:
+    """Publish a well-formed 10 m/s command at ~1 kHz for ``seconds``; returns (start, end) wall times.
+    ``stall`` = (every, silent): go silent for ``silent`` s every ``every`` s (the robot holds after its
+    deadline, then ramps from rest again)."""
     from sim.bus.messages import VelocityCommand
 
     pub = session.declare_publisher(f"{ROBOT}/cmd/ee_velocity")
     t0 = time.perf_counter()
-    for k in range(int(seconds * 1000)):
-        pub.put(VelocityCommand(t=0.0, seq=k, linear=[10.0, 0.0, 0.0], source=source).encode())
+    k = 0
+    while (now := time.perf_counter()) - t0 < seconds:
+        if stall is None or (now - t0) % stall[0] < stall[0] - stall[1]:
+            pub.put(VelocityCommand(t=0.0, seq=k, linear=list(linear), source=source).encode())
+            k += 1
         time.sleep(1e-3)
     pub.undeclare()
     return t0, time.perf_counter()
@@ -345,21 +352,26 @@ def authority(tmp: Path, model: Path) -> dict:
     from sim.bus.transport import TransportError, ZenohOptions, open_session
 
     out: dict[str, Any] = {}
-    # 1) a foreign publisher at 10 m/s: alone (the policy killed), then fighting the serving policy
-    for name, kill_policy in (("foreign_10m_s_alone", True), ("foreign_10m_s_with_policy", False)):
+    # 1) a foreign publisher at 10 m/s: alone (the policy killed), fighting the serving policy, and alone with
+    #    stalls (silent 0.12 s every 0.4 s: the robot holds, then ramps from rest) along -y (within reach)
+    cases = (("foreign_10m_s_alone", True, None, (10.0, 0.0, 0.0)),
+             ("foreign_10m_s_with_policy", False, None, (10.0, 0.0, 0.0)),
+             ("foreign_10m_s_ramps_after_stalls", True, (0.4, 0.12), (0.0, -10.0, 0.0)))
+    for name, kill_policy, stall, linear in cases:
         with Loop(tmp, model, duration=12.0) as loop, loop.session() as s:
             time.sleep(5.0)
             if kill_policy:
                 loop.procs["policy"].kill()
-            t0, t1 = _intrude(s)
+            t0, t1 = _intrude(s, 2.5 if stall else 2.0, stall=stall, linear=linear)
             stats = loop.wait_sim()
         d = ticks(loop.log_path)
-        sel = (d["wall"][20:] >= t0) & (d["wall"][20:] < t1)
+        sel = (d["wall"][20:] >= t0) & (d["wall"][20:] < t1 + 0.3)
         moved = d["position"][(d["wall"] >= t0) & (d["wall"] < t1)]
-        out[name] = {"max_speed_m_s": float(_speed(d)[sel].max()), "limit_m_s": 0.25,
+        top = float(_speed(d)[sel].max())
+        out[name] = {"max_speed_m_s": top, "limit_m_s": LIMIT, "ratio_to_limit": top / LIMIT,
                      "displacement_mm": float(1e3 * np.linalg.norm(moved[-1] - moved[0])), "seconds": t1 - t0,
                      "max_commanded_m_s": float(np.linalg.norm(d["velocity_cmd"], axis=1).max()),
-                     "intruder_commands_at_sim": stats["sources"].get("intruder", 0)}
+                     "holds": stats.get("holds"), "intruder_commands_at_sim": stats["sources"].get("intruder", 0)}
     # 2) the same with --accept-source: the robot obeys the policy only
     with Loop(tmp, model, duration=12.0, sim_args=("--accept-source", POLICY_SOURCE)) as loop, loop.session() as s:
         time.sleep(5.0)
@@ -601,11 +613,14 @@ def markdown(r: dict) -> str:
     if "authority" in r:
         a = r["authority"]
         out += ["## Command authority", "", "| case | figure |", "|---|---|"]
-        for k in ("foreign_10m_s_alone", "foreign_10m_s_with_policy"):
+        for k in ("foreign_10m_s_alone", "foreign_10m_s_with_policy", "foreign_10m_s_ramps_after_stalls"):
             if k in a:
                 f = a[k]
-                out.append(f"| {k.replace('_', ' ')} | arm speed max {f['max_speed_m_s']:.3f} m/s (limit "
-                           f"{f['limit_m_s']}), moved {f['displacement_mm']:.0f} mm in {f['seconds']:.1f} s |")
+                ratio = f.get("ratio_to_limit", f["max_speed_m_s"] / f["limit_m_s"])
+                holds = f", {f['holds']} holds" if f.get("holds") is not None and "stalls" in k else ""
+                out.append(f"| {k.replace('_', ' ')} | arm speed max {f['max_speed_m_s']:.3f} m/s = {ratio:.3f} x the "
+                           f"limit {f['limit_m_s']} (goal <= 1.02), moved {f['displacement_mm']:.0f} mm in "
+                           f"{f['seconds']:.1f} s{holds} |")
         out.append(f"| foreign 10 m/s, `--accept-source` | moved {a['accept_source']['displacement_mm']:.2f} mm; "
                    f"{a['accept_source']['refused_commands']} commands refused |")
         ac = a["access_control"]

@@ -1,25 +1,28 @@
 """``serve bench``: the closed loop at 1 kHz against the floor of this machine, in one run.
 
-1. **floor** — a bare zenoh ping-pong between two processes at the same rate with messages of the
-   same sizes (ping = a ``RobotState``, pong = a ``VelocityCommand``). The echo side hands samples
-   from the callback to a worker thread exactly as the policy does (DESIGN §5), so the difference
-   between the two measurements is the policy's own work (decode, model, limits, encode).
-2. **loop** — ``sim run`` (real time, 1 kHz) and ``serve start`` as separate processes; the robot
-   measures, per tick, state published -> command answering it received.
+Every loop is measured next to its **floor**, taken just before it in the same run: a bare zenoh ping-pong
+between two processes at the same rate with messages of the same sizes, whose echo side hands samples
+from the callback to a worker thread exactly as the policy does (DESIGN §5) — so the difference between
+the two is our own work (decode, model, limits, encode, and the robot's tick).
 
-Each in two topologies: **peer** (the two processes linked directly) and **router** (both in client
-mode, a ``serve router`` process in between — how nodes on several hosts meet). Then, peer to peer:
+1. **the tick alone** — ``sim run`` at 1 kHz with no policy: the thread CPU of the tick's stages
+   (publish, control, physics; ``tick_cpu_us``) and the process's CPU;
+2. **peer** — ``sim run`` (real time, 1 kHz) and ``serve start`` linked directly;
+3. **router** — both in client mode through a ``serve router`` process, with scripted pushes
+   (``--pushes human``), as the docker-compose deployment runs; answered commands per second;
+4. **ROS 2** — ``sim run --ros2`` + ``serve start --ros2`` (PoseStamped in, TwistStamped out on
+   rmw_zenoh's keys, peer to peer) with the topics at 1 kHz and at 100 Hz, against a floor of ROS-sized
+   messages; latency as the robot measures it (state handed to the face -> its TwistStamped back);
+5. **faces** — the peer JSON loop in alternating pairs, faces off and on: the Foxglove live view with a
+   subscribed third-party client (:mod:`bench.foxglove_client`) and the robot's ROS 2 face at 100 Hz with a
+   subscriber; the median over the pairs of the added share of late ticks.
 
-3. **the robot's ROS 2 face on the JSON loop** — the 1 kHz JSON loop in alternating runs with
-   ``sim run --ros2`` off and on (topics at 100 Hz, to a subscriber in this process): what the face
-   costs the loop, as the median over the pairs of the added share of late ticks;
-4. **ROS 2 loop** — ``sim run --ros2`` + ``serve start --ros2`` (PoseStamped in, TwistStamped out on
-   rmw_zenoh's keys) with the ROS 2 topics at 100 Hz and at 1 kHz: latency of the answered states, as the
-   robot measures it (state handed to the face -> its TwistStamped back in the robot as a command).
-
-All: p50 / p99 / max of that latency, the share of ticks whose answer came too late (after the next
-tick began), lost answers, and the CPU share of each process. The first ``warmup`` seconds are
-excluded. Results: ``<out>/serve.json`` and ``<out>/serve.md``. Nothing here asserts a speed.
+For every loop: p50 / p99 / max latency (state published -> command answering it received), late ticks
+(the answer came after the next state was sent), lost answers, answered commands per second, the CPU
+share of each process, and the per-stage thread CPU of the tick (publish, control, physics) and of the
+policy's path (decode, model, encode, put: ``stage_cpu_us`` in its info) with its latency from the
+callback to the publish. The first ``warmup`` seconds are excluded. Results: ``<out>/serve.json`` and
+``<out>/serve.md``. Nothing here asserts a speed.
 
     python -m serve.bench echo --listen EP          (role used by run())
     python -m serve.bench ping --connect EP ...     (role used by run())
@@ -45,10 +48,18 @@ import numpy as np
 
 PING_KEY, PONG_KEY = "bench/ping", "bench/pong"
 TOPOLOGIES = ("peer", "router")
-FACE_ROUNDS = 3          # alternating ROS 2 face off / on runs
-GOALS = {   # per topology: median loop latency, median the policy adds to the floor, share of late ticks
-    "peer": {"median_ms": 0.5, "added_median_ms": 0.2, "late_share": None},
-    "router": {"median_ms": None, "added_median_ms": 0.1, "late_share": 0.05},
+FACE_ROUNDS = 3          # alternating faces off / on runs
+# the issue's goals (hot path, issue 15): per part, what the summary checks
+GOALS = {
+    "tick_cpu_p50_us": 150.0,           # sim tick (publish + control + physics), no policy: median thread CPU
+    "policy_path_p50_us": 50.0,         # policy: callback -> publish, median
+    "peer_added_p50_ms": 0.1,           # peer loop p50 minus the floor's
+    "peer_added_late_points": 1.0,      # peer loop late ticks minus the floor's (percentage points)
+    "router_added_late_points": 2.0,
+    "router_answered_per_s": 990.0,
+    "ros2_p50_ms": 0.6,                 # ROS 2 loop at 1 kHz
+    "ros2_added_late_points": 2.0,
+    "faces_added_late_points": 0.5,     # Foxglove view + ROS 2 face (100 Hz) on, against off
 }
 
 
@@ -59,6 +70,16 @@ class BenchSettings:
     warmup: float = 2.0         # s excluded at the start
     model: Path | None = None   # default: a small reach model trained here in a few seconds
     topologies: tuple[str, ...] = TOPOLOGIES
+    ros2: bool = True           # the ROS 2 loops and the faces pairs (peer)
+    pushes: str = "human"       # through the router: the deployment's scripted pushes
+
+
+def _ros2_sizes() -> tuple[int, int]:
+    """Byte sizes of a PoseStamped and a TwistStamped in ``world`` (CDR) with rmw_zenoh's attachment."""
+    from sim.bus import ros2
+    from sim.bus.rmw_zenoh import ATTACHMENT_BYTES
+
+    return (ros2.StampedCdr(7, "world").size + ATTACHMENT_BYTES, ros2.StampedCdr(6, "world").size + ATTACHMENT_BYTES)
 
 
 def _message_sizes() -> tuple[int, int]:
@@ -240,16 +261,67 @@ def _velocity_cost_us(model_path: Path) -> float:
     m = load_model(model_path)
     x = np.asarray(m.target) + 0.05
     m.velocity(x)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for _ in range(2000):
         m.velocity(x)
-    return (time.perf_counter() - t0) / 2000 * 1e6
+    return (time.thread_time() - t0) / 2000 * 1e6
+
+
+def _sim_alone(settings: BenchSettings, tmp: Path) -> dict:
+    """``sim run`` at the rate with nobody commanding it: the tick's own cost."""
+    from sim.bus.transport import free_port
+
+    sim = python_process("-m", "sim.cli", "run", "--robot", "alone", "--duration",
+                         str(settings.duration + settings.warmup), "--rate", str(settings.rate),
+                         "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{free_port()}",
+                         stderr=subprocess.PIPE)
+    _, err = sim.communicate(timeout=settings.duration * 5 + 120)
+    stats = sim_stats(sim, err)
+    return {"tick_cpu_us": stats.get("tick_cpu_us"), "cpu_percent": {"sim": 100 * stats["cpu_s"] / stats["wall_s"]},
+            "cpu_us_per_tick": 1e6 * stats["cpu_s"] / max(1, stats["ticks"]), "overruns": stats.get("overruns", 0)}
+
+
+class _FoxgloveWatcher:
+    """A third-party Foxglove client subscribed to every channel of a view, in a thread of its own."""
+
+    def __init__(self, port: int, seconds: float):
+        self.port, self.seconds, self.messages = port, seconds, 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        import asyncio
+
+        from bench.foxglove_client import FoxgloveClient
+
+        async def watch() -> None:
+            for _ in range(600):
+                try:
+                    c = await FoxgloveClient.connect(f"ws://127.0.0.1:{self.port}")
+                    break
+                except OSError:
+                    await asyncio.sleep(0.05)
+            else:
+                return
+            await c.receive(0.5)                       # the advertisements
+            await c.subscribe()
+            t_end = time.monotonic() + self.seconds
+            while time.monotonic() < t_end:
+                self.messages += len(await c.receive(0.5))
+            await c.close()
+
+        try:
+            asyncio.run(watch())
+        except Exception as e:                          # the bench reports the count; a failure shows as 0
+            print(f"serve bench: Foxglove client: {e}", file=sys.stderr)
 
 
 def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, topology: str,
-          ros_rate: float | None = None, ros_policy: bool = False) -> dict:
+          ros_rate: float | None = None, ros_policy: bool = False, pushes: str = "none",
+          foxglove: bool = False) -> dict:
     """One closed-loop run. ``ros_rate``: the robot is a ROS 2 node too, publishing at that rate (to a
-    subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's."""
+    subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's;
+    ``foxglove``: the robot serves its live view, to a subscribed third-party client."""
     from serve.policy import query_info, wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
@@ -259,6 +331,8 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     infos = []
     ros_endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim_ros = [] if ros_rate is None else ["--ros2", "--ros-rate", str(ros_rate), "--connect", ros_endpoint]
+    fox_port = free_port()
+    sim_fox = ["--foxglove", f"127.0.0.1:{fox_port}"] if foxglove else []
     listen_ros = ros_rate is not None and not ros_policy      # someone listens: the face's puts really leave
     ros_samples = [0]
     with _Topology(topology) as topo:
@@ -275,7 +349,9 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                 start = ",".join(str(v) for v in target + np.array([0.05, -0.05, 0.03]))
                 sim = python_process("-m", "sim.cli", "run", "--robot", robot, "--duration",
                           str(settings.duration + settings.warmup), "--rate", str(settings.rate), "--start", start,
-                          "--tick-log", str(log), *topo.args(listener=False), *sim_ros, stderr=subprocess.PIPE)
+                          "--pushes", pushes, "--tick-log", str(log), *topo.args(listener=False), *sim_ros, *sim_fox,
+                          stderr=subprocess.PIPE)
+                watcher = _FoxgloveWatcher(fox_port, settings.duration) if foxglove else None
                 while sim.poll() is None:       # the policy's CPU over the window in which it serves states
                     time.sleep(1.0)
                     try:
@@ -285,6 +361,8 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                 sim_err = sim.stderr.read()
                 if listen_ros:
                     listener.undeclare()
+                if watcher is not None:
+                    watcher.thread.join(10)
         finally:
             policy.send_signal(signal.SIGINT)
             policy.wait(timeout=20)
@@ -304,23 +382,30 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
         lost = max(0, int(stats["ros2"]["published"]) - int(np.isfinite(d["latency"]).sum()))
     serving = [(t, i) for t, i in infos if i["states"] > 0]
     (ta, ia), (tb, ib) = serving[1], serving[-1]
+    span = float(wall[-1] - wall[0])
     extra = {} if ros_rate is None else {"ros2": stats.get("ros2"), "ros2_rate_hz": ros_rate,
                                          "ros2_samples_to_listener": ros_samples[0] if listen_ros else None}
+    if foxglove:
+        extra["foxglove_messages_to_client"] = watcher.messages
     return {**percentiles_ms(lat), "ticks": int(lat.size), "lost": lost, "answered": int(np.isfinite(lat).sum()),
+            "answered_per_s": float(np.isfinite(lat).sum() / span) if span > 0 else 0.0,
             **extra, "late_share": float(np.mean(late)),
-            "tick_rate_hz": float((lat.size - 1) / (wall[-1] - wall[0])),
+            "tick_rate_hz": float((lat.size - 1) / span),
             "cpu_percent": {"sim": 100 * stats["cpu_s"] / stats["wall_s"],
                             "policy": 100 * (ib["cpu_s"] - ia["cpu_s"]) / (tb - ta)},
+            "tick_cpu_us": stats.get("tick_cpu_us"), "policy_stage_cpu_us": ib.get("stage_cpu_us"),
             "policy_internal_us": ib["latency_us"], "policy_dropped": ib["dropped"],
-            "sim_overruns": stats.get("overruns", 0)}
+            "sim_overruns": stats.get("overruns", 0), "pushes": pushes}
 
 
 def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSettings()) -> dict:
-    """Measure floor and loop in each topology, write ``serve.json`` and ``serve.md`` into ``out_dir``."""
+    """Measure every part (floor next to loop), write ``serve.json`` and ``serve.md`` into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sizes = _message_sizes()
     parts: dict[str, dict] = {}
+    say = lambda text: print(f"serve bench: {text} ...", file=sys.stderr)  # noqa: E731
+    d, r = settings.duration, settings.rate
     with tempfile.TemporaryDirectory() as tmp_:
         tmp = Path(tmp_)
         if settings.model is None:
@@ -328,119 +413,192 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
         else:
             from learn import load_model
             model, target = settings.model, np.asarray(load_model(settings.model).target)
+        say(f"the tick alone (sim run, no policy, {d:g} s at {r:g} Hz)")
+        alone = _sim_alone(settings, tmp)
         for topology in settings.topologies:
-            print(f"serve bench: {topology}: floor (zenoh ping-pong, {settings.duration:g} s at {settings.rate:g} Hz)"
-                  " ...", file=sys.stderr)
+            say(f"{topology}: floor (zenoh ping-pong, {d:g} s at {r:g} Hz)")
             floor = _floor(settings, sizes, tmp, topology)
-            print(f"serve bench: {topology}: closed loop (sim run + serve start) ...", file=sys.stderr)
-            loop = _loop(settings, model, target, tmp, topology)
-            parts[topology] = {"floor": floor, "loop": loop, "summary": _summary(topology, floor, loop)}
-        ros = _ros2_parts(settings, model, target, tmp) if "peer" in settings.topologies else None
+            pushes = settings.pushes if topology == "router" else "none"
+            say(f"{topology}: closed loop (sim run + serve start{', pushes ' + pushes if pushes != 'none' else ''})")
+            loop = _loop(settings, model, target, tmp, topology, pushes=pushes)
+            parts[topology] = {"floor": floor, "loop": loop}
+        ros = _ros2_parts(settings, model, target, tmp) if settings.ros2 and "peer" in settings.topologies else None
         velocity_us = _velocity_cost_us(model)
     result = {
         "protocol": {"rate_hz": settings.rate, "duration_s": settings.duration, "warmup_s": settings.warmup,
-                     "state_bytes": sizes[0], "command_bytes": sizes[1],
+                     "state_bytes": sizes[0], "command_bytes": sizes[1], "ros2_bytes": list(_ros2_sizes()),
                      "transport": {"peer": "zenoh peer-to-peer, tcp loopback",
                                    "router": "zenoh clients through a serve router process, tcp loopback"},
                      "cpus": os.cpu_count(), "load_avg_at_end": list(os.getloadavg())},
+        "tick_alone": alone,
         "topologies": parts,
         "model_velocity_us": velocity_us,
-        "summary": {t: p["summary"] for t, p in parts.items()},
     }
     if ros is not None:
         result["ros2"] = ros
-        result["summary"]["ros2"] = ros["summary"]
+    result["summary"] = summary(result)
     (out_dir / "serve.json").write_text(json.dumps(result, indent=2))
     (out_dir / "serve.md").write_text(markdown(result))
     return result
 
 
 def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path) -> dict:
-    """The robot's ROS 2 face on the JSON loop (alternating off/on runs) and the ROS 2 loop at 100 Hz and 1 kHz."""
+    """The ROS 2 loop at 1 kHz and 100 Hz next to a ROS-sized floor, then the faces in alternating pairs."""
+    say = lambda text: print(f"serve bench: {text} ...", file=sys.stderr)  # noqa: E731
+    say("ROS 2: floor (zenoh ping-pong of PoseStamped / TwistStamped sizes, peer)")
+    floor = _floor(settings, _ros2_sizes(), tmp, "peer")
+    loops = {}
+    for rate in (settings.rate, 100.0):
+        say(f"ROS 2 loop (sim run --ros2 --ros-rate {rate:g} + serve start --ros2)")
+        loops[f"{rate:g}"] = _loop(settings, model, target, tmp, "peer", ros_rate=rate, ros_policy=True)
     short = dataclasses.replace(settings, duration=settings.duration / FACE_ROUNDS)
     pairs = []
     for k in range(FACE_ROUNDS):
-        print(f"serve bench: peer: JSON loop with the robot's ROS 2 face off / on (100 Hz, listened to), round "
-              f"{k + 1} of {FACE_ROUNDS} ...", file=sys.stderr)
+        say(f"faces off / on (Foxglove view with a subscribed client + ROS 2 face at 100 Hz, listened to), round "
+            f"{k + 1} of {FACE_ROUNDS}")
         pairs.append((_loop(short, model, target, tmp, "peer"),
-                      _loop(short, model, target, tmp, "peer", ros_rate=100.0)))
-    added = float(np.median([on["late_share"] - off["late_share"] for off, on in pairs]))
-    face = {"rounds": FACE_ROUNDS, "duration_s_each": short.duration,
-            "late_share_off": [off["late_share"] for off, _ in pairs],
-            "late_share_on": [on["late_share"] for _, on in pairs],
-            "p50_ms_off": [off["p50"] for off, _ in pairs], "p50_ms_on": [on["p50"] for _, on in pairs],
-            "cpu_sim_off": [off["cpu_percent"]["sim"] for off, _ in pairs],
-            "cpu_sim_on": [on["cpu_percent"]["sim"] for _, on in pairs],
-            "ros2_samples_to_listener": [on["ros2_samples_to_listener"] for _, on in pairs],
-            "median_late_share_added": added}
-    loops = {}
-    for rate in (100.0, settings.rate):
-        print(f"serve bench: peer: ROS 2 loop (sim run --ros2 --ros-rate {rate:g} + serve start --ros2) ...",
-              file=sys.stderr)
-        loops[f"{rate:g}"] = _loop(settings, model, target, tmp, "peer", ros_rate=rate, ros_policy=True)
-    summary = {"face_late_share_added": added, "goals": {"ROS 2 face adds <= 1 % late ticks": bool(added <= 0.01)},
-               **{f"loop_{k}hz_{q}_ms": v[q] for k, v in loops.items() for q in ("p50", "p99")}}
-    return {"face": face, "loops": loops, "summary": summary}
+                      _loop(short, model, target, tmp, "peer", ros_rate=100.0, foxglove=True)))
+    faces = {"rounds": FACE_ROUNDS, "duration_s_each": short.duration,
+             "late_share_off": [off["late_share"] for off, _ in pairs],
+             "late_share_on": [on["late_share"] for _, on in pairs],
+             "p50_ms_off": [off["p50"] for off, _ in pairs], "p50_ms_on": [on["p50"] for _, on in pairs],
+             "cpu_sim_off": [off["cpu_percent"]["sim"] for off, _ in pairs],
+             "cpu_sim_on": [on["cpu_percent"]["sim"] for _, on in pairs],
+             "tick_cpu_p50_off": [_tick_total(off, "p50") for off, _ in pairs],
+             "tick_cpu_p50_on": [_tick_total(on, "p50") for _, on in pairs],
+             "ros2_samples_to_listener": [on["ros2_samples_to_listener"] for _, on in pairs],
+             "foxglove_messages_to_client": [on["foxglove_messages_to_client"] for _, on in pairs],
+             "median_late_share_added": float(np.median([on["late_share"] - off["late_share"] for off, on in pairs]))}
+    return {"floor": floor, "loops": loops, "faces": faces}
 
 
-def _summary(topology: str, floor: dict, loop: dict) -> dict:
-    goals = GOALS[topology]
-    added = loop["p50"] - floor["p50"]
-    out = {"floor_p50_ms": floor["p50"], "loop_p50_ms": loop["p50"], "added_p50_ms": added,
-           "floor_p99_ms": floor["p99"], "loop_p99_ms": loop["p99"], "loop_late_share": loop["late_share"],
-           "floor_late_share": floor["late_share"], "loop_lost": loop["lost"], "goals": {}}
-    if goals["median_ms"] is not None:
-        out["goals"][f"median <= {goals['median_ms']} ms"] = bool(loop["p50"] <= goals["median_ms"])
-    out["goals"][f"policy adds <= {1e3 * goals['added_median_ms']:.0f} µs to the median"] = \
-        bool(added <= goals["added_median_ms"])
-    if goals["late_share"] is not None:
-        out["goals"][f"late ticks <= {100 * goals['late_share']:.0f} %"] = bool(loop["late_share"] <= goals["late_share"])
+def _tick_total(part: dict, q: str = "p50") -> float | None:
+    """The tick's publish + control + physics thread CPU (µs) of a part: the sum of the stages' ``q``."""
+    t = part.get("tick_cpu_us") or {}
+    if not all(k in t for k in ("publish", "control", "physics")):
+        return None
+    return float(sum(t[k][q] for k in ("publish", "control", "physics")))
+
+
+def _policy_total(part: dict, q: str = "p50") -> float | None:
+    t = part.get("policy_stage_cpu_us") or {}
+    if "total" not in t:
+        return None
+    return float(t["total"][q])
+
+
+def summary(r: dict) -> dict:
+    """The figures the goals are about, and whether each is met (None: not measured)."""
+    g, out, met = GOALS, {}, {}
+    tick = _tick_total(r["tick_alone"])
+    out["tick_cpu_p50_us"] = tick
+    met[f"sim tick CPU (publish + control + physics), no policy, median <= {g['tick_cpu_p50_us']:g} µs"] = (
+        None if tick is None else tick <= g["tick_cpu_p50_us"])
+    for name, part in r["topologies"].items():
+        f, l_ = part["floor"], part["loop"]
+        s = out[name] = {"floor_p50_ms": f["p50"], "loop_p50_ms": l_["p50"], "added_p50_ms": l_["p50"] - f["p50"],
+                         "floor_late_share": f["late_share"], "loop_late_share": l_["late_share"],
+                         "added_late_points": 100 * (l_["late_share"] - f["late_share"]), "lost": l_["lost"],
+                         "answered_per_s": l_["answered_per_s"], "policy_path_p50_us": l_["policy_internal_us"]["p50"],
+                         "tick_cpu_p50_us": _tick_total(l_), "policy_cpu_p50_us": _policy_total(l_),
+                         "cpu_percent": {**{f"floor {k}": v for k, v in f["cpu_percent"].items()}, **l_["cpu_percent"]}}
+        if name == "peer":
+            met[f"peer: p50 within {g['peer_added_p50_ms']:g} ms of the floor"] = s["added_p50_ms"] <= g["peer_added_p50_ms"]
+            met[f"peer: late ticks within {g['peer_added_late_points']:g} point of the floor's"] = (
+                s["added_late_points"] <= g["peer_added_late_points"])
+            met["peer: 0 lost"] = s["lost"] == 0
+            met[f"policy path (callback -> publish) median <= {g['policy_path_p50_us']:g} µs"] = (
+                s["policy_path_p50_us"] <= g["policy_path_p50_us"])
+        else:
+            met[f"router: late ticks within {g['router_added_late_points']:g} points of the floor's"] = (
+                s["added_late_points"] <= g["router_added_late_points"])
+            met[f"router: >= {g['router_answered_per_s']:g} answered commands/s (pushes: {l_['pushes']})"] = (
+                s["answered_per_s"] >= g["router_answered_per_s"])
+    if "ros2" in r:
+        ros, f = r["ros2"], r["ros2"]["floor"]
+        fast = ros["loops"][f"{r['protocol']['rate_hz']:g}"]
+        out["ros2"] = {"floor_p50_ms": f["p50"], "floor_late_share": f["late_share"], "loop_p50_ms": fast["p50"],
+                       "loop_late_share": fast["late_share"],
+                       "added_late_points": 100 * (fast["late_share"] - f["late_share"]),
+                       "loop_100hz_p50_ms": ros["loops"]["100"]["p50"],
+                       "faces_added_late_points": 100 * ros["faces"]["median_late_share_added"]}
+        met[f"ROS 2 loop at 1 kHz: p50 <= {g['ros2_p50_ms']:g} ms"] = fast["p50"] <= g["ros2_p50_ms"]
+        met[f"ROS 2 loop at 1 kHz: late within {g['ros2_added_late_points']:g} points of the floor's"] = (
+            out["ros2"]["added_late_points"] <= g["ros2_added_late_points"])
+        met[f"faces (Foxglove view + ROS 2 face at 100 Hz) add <= {g['faces_added_late_points']:g} points of late ticks"] = (
+            out["ros2"]["faces_added_late_points"] <= g["faces_added_late_points"])
+    out["goals"] = met
     return out
 
 
+def _stages(d: dict | None, names: tuple[str, ...]) -> str:
+    if not d or "n" not in d or not d["n"]:
+        return "–"
+    return ", ".join(f"{k} {d[k]['p50']:.0f}" for k in names if k in d) + f" (sum of medians " \
+        f"{sum(d[k]['p50'] for k in names if k in d):.0f}; total p99 {d['total']['p99']:.0f})"
+
+
 def markdown(r: dict) -> str:
-    p = r["protocol"]
+    p, sm = r["protocol"], r["summary"]
     row = lambda name, d, cpu: (f"| {name} | {d['p50']:.3f} | {d['p99']:.3f} | {d['max']:.2f} | "  # noqa: E731
-                                f"{100 * d['late_share']:.2f} % | {100 * d['over_2ms_share']:.2f} % | {d['lost']} | {cpu} |")
+                                f"{100 * d['late_share']:.2f} % | {d['lost']} | "
+                                f"{d.get('answered_per_s', float('nan')):.0f} | {cpu} |")
+    cpu = lambda d: ", ".join(f"{k} {v:.0f} %" for k, v in d["cpu_percent"].items())  # noqa: E731
+    tick_stages, policy_stages = ("publish", "control", "physics"), ("decode", "model", "encode", "put")
     lines = [
         f"# serve bench: state -> command latency at {p['rate_hz']:g} Hz over zenoh (loopback)",
         "",
         f"{p['duration_s']:g} s per part after {p['warmup_s']:g} s warm-up; state {p['state_bytes']} B, "
-        f"command {p['command_bytes']} B; {p['cpus']} CPUs, load average at the end {p['load_avg_at_end'][0]:.1f}.",
+        f"command {p['command_bytes']} B (ROS 2: pose {p['ros2_bytes'][0]} B, twist {p['ros2_bytes'][1]} B with the "
+        f"attachment); {p['cpus']} CPUs, load average at the end {p['load_avg_at_end'][0]:.1f}. Every floor is "
+        "measured just before its loop.",
         "",
-        "| | p50 (ms) | p99 (ms) | max (ms) | late ticks | > 2 ms | lost | CPU |",
+        "| | p50 (ms) | p99 (ms) | max (ms) | late ticks | lost | answered/s | CPU |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for topology, part in r["topologies"].items():
         f, l_ = part["floor"], part["loop"]
-        cpu = lambda d: ", ".join(f"{k} {v:.0f} %" for k, v in d["cpu_percent"].items())  # noqa: E731
-        lines += [row(f"{topology}: floor, bare zenoh ping-pong", f, cpu(f)),
-                  row(f"{topology}: closed loop, sim run + serve start", l_, cpu(l_))]
-    lines.append("")
-    for topology, part in r["topologies"].items():
-        s, l_ = part["summary"], part["loop"]
-        goals = "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in s["goals"].items())
-        lines.append(f"- {topology}: the policy adds {1e3 * s['added_p50_ms']:.0f} µs to the floor's median; {goals}. "
-                     f"Policy work per state (callback to publish, in the policy process): p50 "
-                     f"{l_['policy_internal_us']['p50']:.0f} µs, p99 {l_['policy_internal_us']['p99']:.0f} µs.")
-    lines += [f"- Model velocity alone: {r['model_velocity_us']:.0f} µs.", ""]
+        pushes = f", pushes {l_['pushes']}" if l_["pushes"] != "none" else ""
+        lines += [row(f"{topology}: floor, bare zenoh ping-pong", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
+                      cpu(f)),
+                  row(f"{topology}: closed loop, sim run + serve start{pushes}", l_, cpu(l_))]
     if "ros2" in r:
-        f, s = r["ros2"]["face"], r["ros2"]["summary"]
-        pct = lambda v: ", ".join(f"{100 * x:.2f}" for x in v)  # noqa: E731
-        lines += ["## ROS 2 (peer to peer)", "",
-                  "| | p50 (ms) | p99 (ms) | max (ms) | late | > 2 ms | lost | CPU |", "|---|---|---|---|---|---|---|---|"]
+        f = r["ros2"]["floor"]
+        lines.append(row("ROS 2: floor, bare zenoh ping-pong (ROS sizes)", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
+                         cpu(f)))
         for k, v in r["ros2"]["loops"].items():
-            cpu = ", ".join(f"{a} {b:.0f} %" for a, b in v["cpu_percent"].items())
-            lines.append(row(f"ROS 2 loop, topics at {k} Hz ({v['answered']} answered)", v, cpu))
-        lines += ["", f"- The robot's ROS 2 face (100 Hz, listened to) on the 1 kHz JSON loop, {f['rounds']} alternating "
-                  f"pairs of {f['duration_s_each']:g} s: late ticks off {pct(f['late_share_off'])} %, on "
-                  f"{pct(f['late_share_on'])} %; median added {100 * s['face_late_share_added']:+.2f} points "
-                  f"(goal <= 1: {'met' if s['goals']['ROS 2 face adds <= 1 % late ticks'] else 'not met'}); sim CPU off "
-                  + ", ".join(f"{x:.0f}" for x in f["cpu_sim_off"]) + " %, on " + ", ".join(f"{x:.0f}" for x in f["cpu_sim_on"])
-                  + " %.",
-                  "- ROS 2 loop: late = the answer came after the next ROS 2 state was sent; lost = published over "
-                  "ROS 2 and never answered.", ""]
-    return "\n".join(lines)
+            lines.append(row(f"ROS 2 loop, topics at {k} Hz", v, cpu(v)))
+    lines += ["", "Thread CPU per stage, medians in µs (sampled every 7th tick / state):", "",
+              "| | sim tick: publish, control, physics | policy: decode, model, encode, put | policy callback -> publish p50 |",
+              "|---|---|---|---|",
+              f"| the tick alone (no policy; process {r['tick_alone']['cpu_us_per_tick']:.0f} µs CPU per tick) | "
+              f"{_stages(r['tick_alone']['tick_cpu_us'], tick_stages)} | – | – |"]
+    loops = [(f"{t}", part["loop"]) for t, part in r["topologies"].items()]
+    if "ros2" in r:
+        loops += [(f"ROS 2 at {k} Hz", v) for k, v in r["ros2"]["loops"].items()]
+    for name, l_ in loops:
+        lines.append(f"| {name} | {_stages(l_['tick_cpu_us'], tick_stages)} | "
+                     f"{_stages(l_['policy_stage_cpu_us'], policy_stages)} | {l_['policy_internal_us']['p50']:.0f} µs |")
+    lines += ["", f"Model velocity alone: {r['model_velocity_us']:.0f} µs (thread CPU, tight loop).", ""]
+    if "ros2" in r:
+        fc = r["ros2"]["faces"]
+        pct = lambda v: ", ".join(f"{100 * x:.2f}" for x in v)  # noqa: E731
+        lines += [f"Faces (the Foxglove view with a subscribed third-party client, and the ROS 2 face at 100 Hz with "
+                  f"a subscriber) on the 1 kHz JSON loop, {fc['rounds']} alternating pairs of {fc['duration_s_each']:g} s: "
+                  f"late ticks off {pct(fc['late_share_off'])} %, on {pct(fc['late_share_on'])} %; median added "
+                  f"**{100 * fc['median_late_share_added']:+.2f} points**; sim CPU off "
+                  + ", ".join(f"{x:.0f}" for x in fc["cpu_sim_off"]) + " %, on "
+                  + ", ".join(f"{x:.0f}" for x in fc["cpu_sim_on"]) + " %; tick thread CPU p50 off "
+                  + ", ".join("–" if x is None else f"{x:.0f}" for x in fc["tick_cpu_p50_off"]) + " µs, on "
+                  + ", ".join("–" if x is None else f"{x:.0f}" for x in fc["tick_cpu_p50_on"]) + " µs; messages to the "
+                  "Foxglove client " + ", ".join(str(x) for x in fc["foxglove_messages_to_client"]) + ", ROS 2 samples "
+                  "to the subscriber " + ", ".join(str(x) for x in fc["ros2_samples_to_listener"]) + ".",
+                  "",
+                  "Late: the answer came after the next state was sent (ROS 2 at 100 Hz: after the next ROS 2 state); "
+                  "lost: never answered (ROS 2: published over ROS 2 and never answered).", ""]
+    lines += ["Goals (issue 15):", ""]
+    lines += [f"- {k}: {'met' if v else 'not met' if v is not None else 'not measured'}" for k, v in sm["goals"].items()]
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -463,13 +621,14 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", type=Path, default=Path("bench/results"))
     r.add_argument("--duration", type=float, default=30.0)
     r.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=list(TOPOLOGIES))
+    r.add_argument("--no-ros2", action="store_true", help="skip the ROS 2 loops and the faces pairs")
     args = p.parse_args(argv)
     if args.role == "echo":
         _echo(args)
     elif args.role == "ping":
         _ping(args)
     else:
-        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology))
+        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), ros2=not args.no_ros2)
         print(json.dumps(run(args.out, settings)["summary"], indent=2))
     return 0
 

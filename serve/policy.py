@@ -56,6 +56,7 @@ from sim.bus.messages import (
     VelocityCommand,
 )
 from sim.bus.transport import json_encoding, query_json
+from sim.pacer import HotLoopGil
 from sim.stagecpu import StageCpu
 from sim.supervisor import supervise
 
@@ -178,6 +179,7 @@ class PolicyNode:
                            key_of=lambda item: str(item[1].key_expr))
         self._loader = ModelLoader(settings.swap, self._swap_in, self._refused)
         self._cpu = StageCpu(POLICY_STAGES)    # sampled thread CPU of the hot path's stages
+        self._gil: HotLoopGil | None = None
         self._stop = threading.Event()
         self.fatal: str | None = None          # why the node stopped by itself (a loop kept dying)
         self._threads: list[threading.Thread] = []
@@ -195,6 +197,7 @@ class PolicyNode:
             s.declare_queryable(k.policy_info, lambda q: self._side(("info", q))),
         ]
         self._loader.start()
+        self._gil = HotLoopGil().enter()      # info replies, swaps and faces never hold the answer up 5 ms
         self._control = supervise(self._control_loop, "policy-control", self._stop, self._die,
                                   on_restart=self._restarted)
         self._threads = [self._control,
@@ -222,6 +225,9 @@ class PolicyNode:
             except Exception:  # already gone with the session
                 pass
         self._decls.clear()
+        if self._gil is not None:
+            self._gil.exit()
+            self._gil = None
 
     def __enter__(self) -> "PolicyNode":
         return self.start()

@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     summary = {k: stats[k] for k in ("ticks", "commands", "malformed", "dropped", "sources", "late", "lost",
                                       "timeouts", "holds", "overruns", "latency_ms", "final_position", "cpu_s",
-                                      "wall_s", "tick_cpu_us", "ros2")
+                                      "wall_s", "tick_cpu_us", "ros2", "foxglove")
                if k in stats}
     print(json.dumps(summary), file=sys.stderr)
     return 0

@@ -65,7 +65,7 @@ from sim.bus.messages import (MAX_PAYLOAD_BYTES, TELEOP_SOURCES, Keys, MessageEr
                               VelocityCommand, WrenchStamped)
 from sim.bus.transport import json_encoding
 from sim.faces import Face, FaceDied, FaceFactory
-from sim.pacer import Pacer
+from sim.pacer import HotLoopGil, Pacer
 from sim.stagecpu import StageCpu
 from sim.ticklog import TickLogWriter
 
@@ -366,6 +366,7 @@ class RobotNode:
         n_ticks = None if s.duration is None else int(round(s.duration / s.dt))
         panda, world, controller, limiter = self.panda, self.world, self.controller, self.limiter
         scheduled = bool(self.pushes.pushes)
+        gil = HotLoopGil().enter()
         try:
             if s.lockstep:
                 self._wait_for_subscriber(state_pub, stop, faces)
@@ -456,6 +457,7 @@ class RobotNode:
             self.stats["cpu_s"] = time.process_time() - cpu0      # whole process, zenoh threads included
             self.stats["wall_s"] = time.perf_counter() - wall0
         finally:
+            gil.exit()
             for d in (token, push_sub, sub, wrench_pub, state_pub):
                 try:
                     d.undeclare()

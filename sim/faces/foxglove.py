@@ -91,6 +91,7 @@ MAX_CLIENT_CHANNELS = 64                    # advertised client channels remembe
 DEFAULT_PUSH = (0.0, 30.0, 0.0)             # N: what an empty push request applies
 LINK_RADIUS = 0.045                         # m: the capsules the arm is drawn with
 PATH_SECONDS = 20.0                         # s of end-effector path shown
+FRAME_CPU_SHARE = 0.2                       # of a core the view's frames may take (30 Hz at 6.7 ms a frame): past it, fewer
 
 
 class FaceError(ValueError):
@@ -225,6 +226,8 @@ class LiveView:
     from zenoh. ``close`` stops the server and the threads.
     """
 
+    name = "foxglove"          # its statistics in the robot's summary
+
     def __init__(self, session: Any, keys: Keys, settings: FoxgloveSettings = FoxgloveSettings(),
                  overlay: Overlay | None = None):
         import foxglove
@@ -298,6 +301,7 @@ class LiveView:
             log.warning("Foxglove view listens on %s:%d: anyone who reaches it can drive the arm "
                         "(within the robot's limits)", settings.host, self.port)
         self._twin = None           # made at the first frame (see _twin_of)
+        self.frames, self.frame_cpu = 0, 0.0      # frames drawn; a frame's thread CPU (s, averaged)
         self._tap = _LogTap()
         logging.getLogger().addHandler(self._tap)
         self._cmd_pub = session.declare_publisher(k.cmd_ee_velocity)
@@ -346,7 +350,10 @@ class LiveView:
 
     # ------------------------------------------------------------ view thread
     def _view_loop(self) -> None:
-        period = 1.0 / self.settings.rate
+        """Frames at ``rate`` Hz, or slower: the period stretches so that the frames take at most
+        ``FRAME_CPU_SHARE`` of a core (their thread CPU, averaged): on a busy machine, or with a scene that
+        costs more, the view gives up frames, not the robot's ticks (it shares their process and its GIL)."""
+        period = min_period = 1.0 / self.settings.rate
         path: deque = deque(maxlen=int(PATH_SECONDS * self.settings.rate))
         last_seq, last_static, last_stats = -1, 0.0, 0.0
         push = np.zeros(3)
@@ -375,9 +382,19 @@ class LiveView:
                     last_static = now
                 else:
                     static = False
+                cpu0 = time.thread_time()
                 self._publish(wall_ns, state, np.asarray(push, dtype=float), path, static)
+                self.frame_cpu = 0.8 * self.frame_cpu + 0.2 * (time.thread_time() - cpu0)
+                period = max(min_period, self.frame_cpu / FRAME_CPU_SHARE)
+                self.frames += 1
             except Exception:     # a slip in drawing must not end the view; logged with its traceback
                 log.exception("live view: frame failed")
+
+    def stats(self) -> dict:
+        """Frames drawn, the frame rate the CPU budget allows now, a frame's thread CPU (ms, averaged)."""
+        return {"frames": self.frames, "frame_cpu_ms": 1e3 * self.frame_cpu,
+                "rate_hz": min(self.settings.rate, FRAME_CPU_SHARE / self.frame_cpu) if self.frame_cpu > 0
+                else self.settings.rate}
 
     def _publish(self, wall_ns: int, state: RobotState, push: np.ndarray, path: deque, static: bool) -> None:
         from foxglove.messages import (FrameTransform, FrameTransforms, Pose, PoseInFrame, Quaternion,
