@@ -10,6 +10,12 @@ Each control tick (1 kHz) the node
 3. computes the Cartesian impedance torques, steps physics, and publishes ``<robot>/state``
    (time, ``seq``, joints, end-effector pose and twist).
 
+Its cost is what physics costs plus little: one read of the arm a tick (the state it publishes is the
+next control's input), the control law one matrix product (:mod:`sim.world.control`), the state encoded
+by msgspec. ``tick_cpu_us`` reports the thread CPU of the stages publish, control and physics (sampled,
+:mod:`sim.stagecpu`); while the loop runs the interpreter hands the GIL over within 0.1 ms
+(:class:`~sim.pacer.HotLoopGil`), so a face's thread never holds the tick or the answer's callback up.
+
 Two clocks:
 
 - **real time** (default): ticks are paced to the wall clock; a command answering state ``n``
@@ -410,6 +416,8 @@ class RobotNode:
                 hold = age > s.deadline
                 if hold != holding:
                     self._hold_changed(hold, latest, reading)
+                if hold and self.teach_when_idle and not self.teaching:
+                    self._teacher.reset()            # yield from here, keeping orientation and posture
                 holding = hold
                 self.teaching = hold and self.teach_when_idle
                 if hold:
@@ -478,7 +486,8 @@ class RobotNode:
         """Into a hold: desired pose := measured pose, the limiter forgets (stopping is immediate). Out of
         it: from where the arm is now, not from where it began to hold (no catch-up jump), the command
         ramping from the arm's own velocity (a held arm still settles: ramping from a zero it is not at
-        made the arm overshoot the plateau); after teaching, in the posture it was left in."""
+        made the arm overshoot the plateau); after teaching, from rest, in the posture it was left in
+        (not carrying on with the hand's motion)."""
         s = self.settings
         if hold:
             self.controller.reset()
@@ -488,11 +497,11 @@ class RobotNode:
                 log.log(logging.INFO if self.teach_when_idle or latest.cmd.source in TELEOP_SOURCES
                         else logging.WARNING, "command older than %.0f ms: %s", 1e3 * s.deadline,
                         "teaching mode" if self.teach_when_idle else "holding still")
-            if self.teach_when_idle:
-                self._teacher.reset()            # yield from here, keeping orientation and posture
+        elif self.teaching:
+            self.controller.reset(posture=True)
         else:
-            v0 = self.limiter.start_from(reading.ee_linear_velocity, self.world.t)
-            self.controller.reset(posture=self.teaching, velocity=v0)
+            v0 = self.limiter.start_from(reading.vel, self.world.t)
+            self.controller.reset(posture=False, velocity=v0)
 
     def _take_pushes(self) -> None:
         """Start the pushes requested on ``<robot>/cmd/push`` (decoded and bounded here, in the tick)."""

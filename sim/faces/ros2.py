@@ -25,8 +25,10 @@ latency, as on the JSON path). A ``/cmd_vel`` Twist carries no stamp and teleop 
 key press: the face repeats the newest one every ``REISSUE_S`` for ``cmd_vel_hold`` seconds.
 
 Every sample is untrusted: queued by a size-capped :class:`~sim.bus.boundary.Inbox`, checked for
-rmw_zenoh's attachment, decoded by :func:`sim.bus.ros2.decode`, range-checked; every refusal is counted
-in the node's :class:`~sim.bus.boundary.DropLog` (reasons ``attachment``, ``malformed``, ``foreign``).
+rmw_zenoh's attachment, read in its fixed CDR layout and range-checked by :mod:`sim.bus.ros2`
+(:func:`~sim.bus.ros2.read_stamped`); every refusal is counted in the node's
+:class:`~sim.bus.boundary.DropLog` (reasons ``attachment``, ``malformed``, ``foreign``). The six state
+messages are written in their fixed layouts too (six ``struct.pack`` calls a state, no message objects).
 """
 
 from __future__ import annotations
