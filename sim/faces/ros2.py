@@ -103,6 +103,7 @@ class RobotRosFace:
         self.counts = {"published": 0, "commands": {}, "reissued": 0}
         self.node: RosNode | None = None
         self._messages: _StateCdr | None = None          # the publish thread's own
+        self._pose = ros2.StampedCdr(7, WORLD_FRAME)       # the tick thread's own (on_tick)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, on_fatal: Any = None) -> "RobotRosFace":
@@ -154,10 +155,22 @@ class RobotRosFace:
 
     # ------------------------------------------------------------------ the tick thread's side: O(1)
     def on_tick(self, state: RobotState, force: np.ndarray) -> None:
-        """Hand over the newest state and push force (called by the tick thread; never blocks)."""
+        """Hand over the newest state and push force (called by the tick thread; never blocks).
+
+        At the tick rate (lockstep, or ``rate`` >= the tick rate) the pose a ROS 2 policy answers goes out
+        from here, right after the JSON state: one ``struct.pack`` and a put that never blocks (congestion
+        control DROP), so a 1 kHz ROS 2 loop's latency holds no thread hand-over; the other five topics
+        follow from the face's thread."""
         self._newest = (state, force)
         if self.every_tick:
+            self._put_pose(state)
             self._fresh.set()
+
+    def _put_pose(self, state: RobotState) -> None:
+        stamp = ros2.stamp_of(state.t)
+        self._remember(stamp, state)
+        p, o = state.ee_position, state.ee_orientation
+        self._pubs["ee_pose"].put_cdr(self._pose.encode(stamp[0], stamp[1], (*p, *o)))
 
     def listening(self) -> bool:
         """Someone subscribes to one of our state topics (lockstep waits for that before ticking)."""
@@ -179,20 +192,28 @@ class RobotRosFace:
             # lockstep: the tick waits for the answer to this state; if it has waited long, send the state again
             again = pacer is None and time.monotonic() - sent > REPUBLISH_S
             if item is not None and (item is not last or again):
+                self._send(*item, again=item is last)
                 last, sent = item, time.monotonic()
-                self._send(*item)
             self._reissue()
 
-    def _send(self, state: RobotState, force: np.ndarray) -> None:
+    def _remember(self, stamp: tuple[int, int], state: RobotState) -> None:
+        """The stamp a TwistStamped answering this state will carry (the tick's or this face's thread;
+        one consumer, the command thread: dict operations are atomic)."""
+        if stamp not in self._answers:
+            self._answers[stamp] = (state.seq, state.t)
+            self._answer_order.append(stamp)
+            if len(self._answer_order) > ANSWERABLE:
+                self._answers.pop(self._answer_order.popleft(), None)
+
+    def _send(self, state: RobotState, force: np.ndarray, again: bool = False) -> None:
         m = self._messages
         if m is None or m.joint_names != state.joint_names:
             m = self._messages = _StateCdr(list(state.joint_names))
         stamp = ros2.stamp_of(state.t)
-        self._answers[stamp] = (state.seq, state.t)
-        self._answer_order.append(stamp)
-        if len(self._answer_order) > ANSWERABLE:
-            self._answers.pop(self._answer_order.popleft(), None)
+        self._remember(stamp, state)
         for i, (name, payload) in enumerate(m.encode(stamp, state, force)):
+            if name == "ee_pose" and self.every_tick and not again:
+                continue                  # the tick thread sent it (on_tick)
             if i and not self.every_tick:
                 # encoding holds the GIL: short slices, so the robot's tick and its zenoh callbacks are not held
                 # up by a whole burst (lockstep: the tick waits for us anyway)
