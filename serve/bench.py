@@ -345,7 +345,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                                            listen=[ros_endpoint] if ros_rate is not None else [])) as s:
                 if listen_ros:
                     listener = s.declare_subscriber("0/**", lambda _: ros_samples.__setitem__(0, ros_samples[0] + 1))
-                wait_for_policy(s, robot, 30)
+                wait_for_policy(s, robot, 120)       # serve start checks its model first: a busy machine is slow
                 start = ",".join(str(v) for v in target + np.array([0.05, -0.05, 0.03]))
                 sim = python_process("-m", "sim.cli", "run", "--robot", robot, "--duration",
                           str(settings.duration + settings.warmup), "--rate", str(settings.rate), "--start", start,
