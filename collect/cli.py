@@ -8,6 +8,7 @@ finished so far.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from collect.mcap_io import RecordingError
 from sim.errors import first_line
+from sim.faces.camera import CameraError
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
@@ -39,6 +41,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from sim.bus.transport import add_zenoh_arguments
+    from sim.faces.camera import add_camera_argument
 
     p = _Parser(prog="collect", description="Record kinesthetic demonstrations of the "
                                 "simulated Panda into MCAP (opens in Foxglove), inspect, repair and export them.")
@@ -62,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record live zenoh traffic on KEYEXPR instead (e.g. 'panda/**')")
     r.add_argument("--duration", type=float, default=None, metavar="S",
                    help="with --from-zenoh: stop after S seconds (default: until Ctrl-C)")
+    add_camera_argument(r)
     add_zenoh_arguments(r)
 
     t = sub.add_parser("teleop", help="drive the simulated Panda from the keyboard (or Foxglove, or the mouse) "
@@ -87,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--robot", default="panda", help="key prefix (default panda)")
     from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
+    add_camera_argument(t)
     add_zenoh_arguments(t)
 
     i = sub.add_parser("info", help="episodes, durations, rates, gaps, topics and run metadata of a recording")
@@ -98,14 +103,39 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("-o", "--out", type=Path, required=True)
 
     e = sub.add_parser("export", help="complete episodes as demonstrations (.npz that learn fit reads), "
-                                      "or the whole recording as a ROS 2 bag (--format ros2)")
+                                      "the whole recording as a ROS 2 bag (--format ros2), or a LeRobot dataset "
+                                      "(--format lerobot)")
     e.add_argument("file", type=Path)
-    e.add_argument("-o", "--out", type=Path, required=True, help="the .npz file, or the new bag directory")
-    e.add_argument("--format", choices=("npz", "ros2"), default="npz",
+    e.add_argument("-o", "--out", type=Path, required=True,
+                   help="the .npz file, or the new bag or dataset directory")
+    e.add_argument("--format", choices=("npz", "ros2", "lerobot"), default="npz",
                    help="npz: demonstrations in the task frame (default); ros2: a rosbag2 directory (MCAP, CDR) "
-                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove")
+                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove; lerobot: a "
+                        "LeRobot dataset (v3.0: parquet frames, MP4 per camera) for LeRobot's training scripts")
     e.add_argument("--include-aborted", action="store_true",
                    help="also export aborted episodes (e.g. the one a killed recording ended in)")
+    lr = e.add_argument_group("--format lerobot")
+    lr.add_argument("--fps", type=int, default=30, help="frames per second of the dataset (default %(default)s)")
+    lr.add_argument("--task", default=None, metavar="TEXT",
+                    help="the task string of every episode (default: the recording's task name)")
+    lr.add_argument("--action", choices=("auto", "command", "measured"), default="auto",
+                    help="action = the commanded end-effector twist (command) or the arm's measured one "
+                         "(measured); auto: command when the recording holds commands (default)")
+    lr.add_argument("--vcodec", choices=("av1", "h264"), default="av1",
+                    help="video codec (default av1, what LeRobot writes)")
+    lr.add_argument("--overwrite", action="store_true", help="replace the dataset directory if it exists")
+    rp2 = sub.add_parser("replay", help="send an episode's recorded commands to a robot again and compare the paths",
+                         description="Replays an episode's recorded commands (kinesthetic recordings: the measured "
+                         "twist) through the robot's command path and limits, on a robot started here at the "
+                         "episode's start, or on a running one (--attach, driven to the start first); prints the "
+                         "replayed vs recorded end-effector path distance.")
+    rp2.add_argument("file", type=Path)
+    rp2.add_argument("--episode", type=int, default=None, help="episode index (default: the first complete one)")
+    rp2.add_argument("--speed", type=float, default=1.0, help="time scale: 2 = twice as fast (default 1)")
+    rp2.add_argument("--attach", action="store_true", help="replay on a robot already running (sim run)")
+    rp2.add_argument("-o", "--out", type=Path, default=None, help="also record the replay to this .mcap")
+    rp2.add_argument("--robot", default=None, help="key prefix (default: the recording's robot)")
+    add_zenoh_arguments(rp2)
     return p
 
 
@@ -119,8 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("record", "teleop"):
             _refuse_to_replace(args.out, args.overwrite)
         return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
-                "export": _export}[args.command](args)
-    except (RecordingError, ValueError, OSError) as e:
+                "export": _export, "replay": _replay}[args.command](args)
+    except (RecordingError, ValueError, OSError, CameraError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
         msg = first_line(e)
@@ -147,6 +177,10 @@ def _record(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.demos < 1:
         raise ValueError(f"--demos must be at least 1, got {args.demos}")
+    if args.camera and args.from_zenoh is not None:
+        raise ValueError("--from-zenoh records the cameras it finds on the bus (sim run --camera ...); "
+                         "--camera renders for --task")
+    _check_cameras(args.camera)
     previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
     try:
         if args.from_zenoh is not None or args.task == "teleop":
@@ -162,13 +196,14 @@ def _record(args: argparse.Namespace) -> int:
                 else:
                     from collect.teleop import record_teleop
 
-                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options)
+                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options,
+                                            cameras=args.camera)
             except TransportError as e:
                 raise RecordingError(str(e)) from None
         else:
             from collect.record import record
             summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
-                             pushes=args.pushes, progress=not args.quiet)
+                             pushes=args.pushes, progress=not args.quiet, cameras=args.camera)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
@@ -184,18 +219,37 @@ def _teleop(args: argparse.Namespace) -> int:
     from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
+    _check_cameras(args.camera)
+    with _sigterm_interrupts(), _transport_errors(TransportError):
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
-                         robot=args.robot, zenoh_options=options_from_args(args))
-    except TransportError as e:
-        raise RecordingError(str(e)) from None
+                         robot=args.robot, zenoh_options=options_from_args(args), cameras=args.camera)
+    print(summary.describe())
+    return 0
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM becomes the Ctrl-C path (finalise the file, then exit) while the block runs."""
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
+    try:
+        yield
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    print(summary.describe())
-    return 0
+
+
+@contextlib.contextmanager
+def _transport_errors(kind):
+    try:
+        yield
+    except kind as e:          # a zenoh configuration or session problem: one line like every other
+        raise RecordingError(str(e)) from None
+
+
+def _check_cameras(cameras) -> None:
+    from sim.faces.camera import check_unique
+    check_unique(cameras)           # CameraSpecError: a ValueError, one line
 
 
 def _main_thread() -> bool:
@@ -216,7 +270,32 @@ def _repair(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(args: argparse.Namespace) -> int:
+    import logging
+
+    from collect.replay import replay
+    from sim.bus.transport import TransportError, options_from_args
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    with _sigterm_interrupts(), _transport_errors(TransportError):
+        summary = replay(args.file, args.episode, args.speed, attach=args.attach, record=args.out,
+                         zenoh_options=options_from_args(args), robot=args.robot)
+    print(summary.describe())
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
+    if args.format == "lerobot":
+        from collect.lerobot import export_lerobot
+        res = export_lerobot(args.file, args.out, fps=args.fps, task=args.task, include_aborted=args.include_aborted,
+                             action=args.action, vcodec=args.vcodec, overwrite=args.overwrite,
+                             progress=lambda line: print(f"export: {line}", file=sys.stderr, flush=True))
+        for line in res.notes:
+            print(f"note: {line}", file=sys.stderr)
+        if res.skipped:
+            print(f"note: {args.file}: skipped {'; '.join(res.skipped)}", file=sys.stderr)
+        print(res.summary())
+        return 0
     if args.format == "ros2":
         from collect.ros2bag import export_ros2
         print(export_ros2(args.file, args.out).summary())
