@@ -177,7 +177,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         return 1
     summary = {k: stats[k] for k in ("ticks", "commands", "malformed", "dropped", "sources", "late", "lost",
                                       "timeouts", "holds", "overruns", "latency_ms", "final_position", "cpu_s",
-                                      "wall_s", "ros2", "cameras")
+                                      "wall_s", "tick_cpu_us", "ros2", "foxglove", "cameras")
                if k in stats}
     print(json.dumps(summary), file=sys.stderr)
     return 0

@@ -28,3 +28,49 @@ def reach_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("m") / "reach.lfd"
     save_model(path, motion)
     return path, motion
+
+
+# A test that hangs fails on its own, with every thread's stack, instead of holding the suite until the CI's
+# bound ends the whole run with no word of which test it was. The bound is far above any test's normal time
+# (the LeRobot venv set-up, ~7 min on a fresh machine, runs in a fixture: the set-up phase gets longer).
+PHASE_LIMIT_S = {"setup": 1800, "call": 600, "teardown": 300}
+
+
+class _Hung(Exception):
+    pass
+
+
+def _on_alarm(signum, frame):
+    raise _Hung("the test went past its time bound (tests/conftest.py PHASE_LIMIT_S); stacks are on stderr")
+
+
+def _bounded(phase: str):
+    import faulthandler
+    import signal
+    import sys
+
+    limit = PHASE_LIMIT_S[phase]
+    previous = signal.signal(signal.SIGALRM, _on_alarm)
+    faulthandler.dump_traceback_later(limit - 1, exit=False, file=sys.__stderr__)
+    signal.alarm(limit)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        faulthandler.cancel_dump_traceback_later()
+        signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    yield from _bounded("setup")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    yield from _bounded("call")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item):
+    yield from _bounded("teardown")
