@@ -8,24 +8,21 @@ finished so far.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
+import threading
+from contextlib import nullcontext
 from pathlib import Path
 
 from collect.mcap_io import RecordingError
 from sim.errors import first_line
+from sim.faces.camera import CameraError
+from sim.process import SignalStop, stop_on_signals
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
-
-
-class _Stop(KeyboardInterrupt):
-    """SIGTERM, turned into the same path as Ctrl-C: finalise the file, then exit."""
-
-
-def _raise_stop(signum, frame) -> None:
-    raise _Stop()
 
 
 class UsageError(Exception):
@@ -39,6 +36,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from sim.bus.transport import add_zenoh_arguments
+    from sim.faces.camera import add_camera_argument
 
     p = _Parser(prog="collect", description="Record kinesthetic demonstrations of the "
                                 "simulated Panda into MCAP (opens in Foxglove), inspect, repair and export them.")
@@ -62,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record live zenoh traffic on KEYEXPR instead (e.g. 'panda/**')")
     r.add_argument("--duration", type=float, default=None, metavar="S",
                    help="with --from-zenoh: stop after S seconds (default: until Ctrl-C)")
+    add_camera_argument(r)
     add_zenoh_arguments(r)
 
     t = sub.add_parser("teleop", help="drive the simulated Panda from the keyboard (or Foxglove, or the mouse) "
@@ -85,8 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rate", type=float, default=100.0, help="sampling rate in Hz (divides 1000; default 100)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--robot", default="panda", help="key prefix (default panda)")
+    t.add_argument("--log-file", type=Path, default=None, metavar="FILE",
+                   help="write the log lines to FILE instead of above the status line")
     from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
+    add_camera_argument(t)
     add_zenoh_arguments(t)
 
     i = sub.add_parser("info", help="episodes, durations, rates, gaps, topics and run metadata of a recording")
@@ -98,14 +100,39 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("-o", "--out", type=Path, required=True)
 
     e = sub.add_parser("export", help="complete episodes as demonstrations (.npz that learn fit reads), "
-                                      "or the whole recording as a ROS 2 bag (--format ros2)")
+                                      "the whole recording as a ROS 2 bag (--format ros2), or a LeRobot dataset "
+                                      "(--format lerobot)")
     e.add_argument("file", type=Path)
-    e.add_argument("-o", "--out", type=Path, required=True, help="the .npz file, or the new bag directory")
-    e.add_argument("--format", choices=("npz", "ros2"), default="npz",
+    e.add_argument("-o", "--out", type=Path, required=True,
+                   help="the .npz file, or the new bag or dataset directory")
+    e.add_argument("--format", choices=("npz", "ros2", "lerobot"), default="npz",
                    help="npz: demonstrations in the task frame (default); ros2: a rosbag2 directory (MCAP, CDR) "
-                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove")
+                        "of every channel with a standard ROS 2 type, for ros2 bag play and Foxglove; lerobot: a "
+                        "LeRobot dataset (v3.0: parquet frames, MP4 per camera) for LeRobot's training scripts")
     e.add_argument("--include-aborted", action="store_true",
                    help="also export aborted episodes (e.g. the one a killed recording ended in)")
+    lr = e.add_argument_group("--format lerobot")
+    lr.add_argument("--fps", type=int, default=30, help="frames per second of the dataset (default %(default)s)")
+    lr.add_argument("--task", default=None, metavar="TEXT",
+                    help="the task string of every episode (default: the recording's task name)")
+    lr.add_argument("--action", choices=("auto", "command", "measured"), default="auto",
+                    help="action = the commanded end-effector twist (command) or the arm's measured one "
+                         "(measured); auto: command when the recording holds commands (default)")
+    lr.add_argument("--vcodec", choices=("av1", "h264"), default="av1",
+                    help="video codec (default av1, what LeRobot writes)")
+    lr.add_argument("--overwrite", action="store_true", help="replace the dataset directory if it exists")
+    rp2 = sub.add_parser("replay", help="send an episode's recorded commands to a robot again and compare the paths",
+                         description="Replays an episode's recorded commands (kinesthetic recordings: the measured "
+                         "twist) through the robot's command path and limits, on a robot started here at the "
+                         "episode's start, or on a running one (--attach, driven to the start first); prints the "
+                         "replayed vs recorded end-effector path distance.")
+    rp2.add_argument("file", type=Path)
+    rp2.add_argument("--episode", type=int, default=None, help="episode index (default: the first complete one)")
+    rp2.add_argument("--speed", type=float, default=1.0, help="time scale: 2 = twice as fast (default 1)")
+    rp2.add_argument("--attach", action="store_true", help="replay on a robot already running (sim run)")
+    rp2.add_argument("-o", "--out", type=Path, default=None, help="also record the replay to this .mcap")
+    rp2.add_argument("--robot", default=None, help="key prefix (default: the recording's robot)")
+    add_zenoh_arguments(rp2)
     return p
 
 
@@ -115,12 +142,20 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"collect: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    # record and teleop take SIGINT/SIGTERM in one place, first, before zenoh or any thread starts:
+    # the stop event ends them at a safe point and the file is finalised
+    long_running = args.command in ("record", "teleop")
+    with stop_on_signals(f"collect {args.command}") if long_running else nullcontext(SignalStop()) as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         if args.command in ("record", "teleop"):
             _refuse_to_replace(args.out, args.overwrite)
-        return {"record": _record, "teleop": _teleop, "info": _info, "repair": _repair,
-                "export": _export}[args.command](args)
-    except (RecordingError, ValueError, OSError) as e:
+            return {"record": _record, "teleop": _teleop}[args.command](args, stop)
+        return {"info": _info, "repair": _repair, "export": _export, "replay": _replay}[args.command](args)
+    except (RecordingError, ValueError, OSError, CameraError) as e:
         # RecordingError, the sim's ValueErrors (unknown task, bad push file) and the zenoh
         # TransportError all carry a one-line message that names the file or option.
         msg = first_line(e)
@@ -138,8 +173,12 @@ def _refuse_to_replace(out: Path, overwrite: bool) -> None:
         raise RecordingError(f"{out}: already exists ({kind}); choose another -o or pass --overwrite")
 
 
-def _record(args: argparse.Namespace) -> int:
+def _record(args: argparse.Namespace, stop: threading.Event) -> int:
+    import logging
+
     from sim.bus.transport import TransportError, options_from_args
+
+    logging.basicConfig(level=logging.INFO, format="collect: %(levelname)s: %(message)s")
 
     if args.from_zenoh is None and not args.task:
         raise ValueError("--task is required (or --from-zenoh KEYEXPR)")
@@ -147,60 +186,89 @@ def _record(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.demos < 1:
         raise ValueError(f"--demos must be at least 1, got {args.demos}")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
-        if args.from_zenoh is not None or args.task == "teleop":
-            from sim.process import return_large_blocks_to_the_os
+    if args.camera and args.from_zenoh is not None:
+        raise ValueError("--from-zenoh records the cameras it finds on the bus (sim run --camera ...); "
+                         "--camera renders for --task")
+    _check_cameras(args.camera)
+    if args.from_zenoh is not None or args.task == "teleop":
+        from sim.process import return_large_blocks_to_the_os
 
-            return_large_blocks_to_the_os()
-            try:
-                zenoh_options = options_from_args(args)
-                if args.from_zenoh is not None:
-                    from collect.live import record_from_zenoh
+        return_large_blocks_to_the_os()
+        try:
+            zenoh_options = options_from_args(args)
+            if args.from_zenoh is not None:
+                from collect.live import record_from_zenoh
 
-                    summary = record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options)
-                else:
-                    from collect.teleop import record_teleop
+                summary = record_from_zenoh(args.from_zenoh, args.out, args.duration, zenoh_options, stop=stop)
+            else:
+                from collect.teleop import record_teleop
 
-                    summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options)
-            except TransportError as e:
-                raise RecordingError(str(e)) from None
-        else:
-            from collect.record import record
-            summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
-                             pushes=args.pushes, progress=not args.quiet)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+                summary = record_teleop(args.out, args.demos, args.rate, args.seed, args.gui, zenoh_options,
+                                        cameras=args.camera, stop=stop)
+        except TransportError as e:
+            raise RecordingError(str(e)) from None
+    else:
+        from collect.record import record
+        summary = record(args.task, args.demos, args.out, seed=args.seed, rate=args.rate, gui=args.gui,
+                         pushes=args.pushes, progress=not args.quiet, cameras=args.camera,
+                         stop=stop)
     text = summary.describe() if hasattr(summary, "describe") else str(summary)
     print(text)
     return INTERRUPTED if getattr(summary, "interrupted", False) else 0
 
 
-def _teleop(args: argparse.Namespace) -> int:
+def _teleop(args: argparse.Namespace, stop: threading.Event) -> int:
     import logging
 
     from collect.teleop import teleop
     from sim.bus.transport import TransportError, options_from_args
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
-    try:
+    _check_cameras(args.camera)
+    with _transport_errors(TransportError):
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
-                         robot=args.robot, zenoh_options=options_from_args(args))
-    except TransportError as e:
-        raise RecordingError(str(e)) from None
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+                         robot=args.robot, zenoh_options=options_from_args(args), cameras=args.camera,
+                         stop=stop, log_file=args.log_file)
     print(summary.describe())
     return 0
 
 
+class _Stop(KeyboardInterrupt):
+    """SIGTERM, turned into the same path as Ctrl-C (collect replay): finalise the file, then exit."""
+
+
+def _raise_stop(signum, frame) -> None:
+    raise _Stop()
+
+
 def _main_thread() -> bool:
-    import threading
     return threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM becomes the Ctrl-C path (finalise the file, then exit) while the block runs (collect replay;
+    record and teleop take both signals through :func:`sim.process.stop_on_signals` instead)."""
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if _main_thread() else None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def _transport_errors(kind):
+    try:
+        yield
+    except kind as e:          # a zenoh configuration or session problem: one line like every other
+        raise RecordingError(str(e)) from None
+
+
+def _check_cameras(cameras) -> None:
+    from sim.faces.camera import check_unique
+    check_unique(cameras)           # CameraSpecError: a ValueError, one line
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -216,7 +284,32 @@ def _repair(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(args: argparse.Namespace) -> int:
+    import logging
+
+    from collect.replay import replay
+    from sim.bus.transport import TransportError, options_from_args
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    with _sigterm_interrupts(), _transport_errors(TransportError):
+        summary = replay(args.file, args.episode, args.speed, attach=args.attach, record=args.out,
+                         zenoh_options=options_from_args(args), robot=args.robot)
+    print(summary.describe())
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
+    if args.format == "lerobot":
+        from collect.lerobot import export_lerobot
+        res = export_lerobot(args.file, args.out, fps=args.fps, task=args.task, include_aborted=args.include_aborted,
+                             action=args.action, vcodec=args.vcodec, overwrite=args.overwrite,
+                             progress=lambda line: print(f"export: {line}", file=sys.stderr, flush=True))
+        for line in res.notes:
+            print(f"note: {line}", file=sys.stderr)
+        if res.skipped:
+            print(f"note: {args.file}: skipped {'; '.join(res.skipped)}", file=sys.stderr)
+        print(res.summary())
+        return 0
     if args.format == "ros2":
         from collect.ros2bag import export_ros2
         print(export_ros2(args.file, args.out).summary())

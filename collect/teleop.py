@@ -35,7 +35,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Sequence, TextIO
 
 import numpy as np
 
@@ -178,21 +178,34 @@ class Terminal:
 
 
 class StatusLine:
-    """One line redrawn in place; log records are printed above it (a logging handler)."""
+    """One line redrawn in place at the bottom of the terminal; log records are printed above it (a
+    logging handler). The line is cut to the terminal's width (read at each draw: a resized window is
+    followed): a line that wrapped would leave a copy of its first rows on the screen at every redraw."""
 
     def __init__(self, out: TextIO):
         self.out, self.text = out, ""
         self.lock = threading.Lock()
 
+    def width(self) -> int:
+        try:
+            return max(20, os.get_terminal_size(self.out.fileno()).columns)
+        except (OSError, ValueError, AttributeError):     # not a terminal (a test's pipe): as wide as it is
+            return 1 << 16
+
+    def _fit(self, text: str) -> str:
+        room = self.width() - 1                         # the last column would wrap on some terminals
+        return text if len(text) <= room else text[:room - 1] + "…"
+
     def draw(self, text: str) -> None:
         with self.lock:
             self.text = text
-            self.out.write("\r\x1b[K" + text)
+            self.out.write("\r\x1b[K" + self._fit(text))
             self.out.flush()
 
     def say(self, line: str) -> None:
+        """``line`` above the status line (it may wrap: it scrolls away), then the status line again."""
         with self.lock:
-            self.out.write("\r\x1b[K" + line + "\n" + self.text)
+            self.out.write("\r\x1b[K" + line.replace("\r", " ") + "\n" + self._fit(self.text))
             self.out.flush()
 
 
@@ -264,9 +277,12 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
            rate: float = 100.0, seed: int = 0, robot: str = DEFAULT_ROBOT,
            zenoh_options: ZenohOptions | None = None, keyboard: bool = True, demos: int | None = None,
            duration: float | None = None, stop: threading.Event | None = None,
-           stdin: int | None = None, stdout: TextIO | None = None) -> TeleopSummary:
+           stdin: int | None = None, stdout: TextIO | None = None, cameras: Sequence = (),
+           log_file: str | Path | None = None) -> TeleopSummary:
     """Record a teleoperated robot into ``out`` until quit (keyboard), ``demos`` complete episodes,
-    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``."""
+    ``duration`` s of robot time, or ``stop``. Starts the robot here unless ``attach``. ``cameras``
+    (:class:`sim.world.camera.CameraSpec`) are rendered here from the robot's states and recorded. With the
+    keyboard, the process's log lines are printed above the status line, or go to ``log_file``."""
     out = Path(out)
     if not out.parent.is_dir():
         raise RecordingError(f"{out}: cannot write (no directory {out.parent})")
@@ -277,8 +293,12 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
     terminal = Terminal(sys.stdin.fileno() if stdin is None else stdin) if keyboard else None
     status = StatusLine(stdout or sys.stdout) if keyboard else None
     handler = None
-    if status is not None:          # log lines go above the status line, not through it
+    if log_file is not None:        # the terminal shows the status line only
+        handler = logging.FileHandler(log_file)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    elif status is not None:        # log lines go above the status line, not through it
         handler = _StatusLog(status)
+    if handler is not None:
         root = logging.getLogger()
         saved_handlers = root.handlers[:]
         root.handlers = [handler]
@@ -287,7 +307,8 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
                                                    "controls": keys.episode_control, "pushes": pushes,
                                                    "robot": "attached" if attach else "own",
                                                    # without a task the goal is where the episodes end
-                                                   "target_declared": task is not None})
+                                                   "target_declared": task is not None,
+                                                   "cameras": [str(c) for c in cameras]})
     interrupted = False
     kb_state = {"keys": 0, "unknown": 0}
     from collect.teleop_recorder import TeleopRecorder
@@ -300,8 +321,13 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             recorder = TeleopRecorder(writer, session, keys, every,
                                       teaching=lambda: node is not None and node.teaching,
                                       demos=demos, on_done=stop.set)
-            view = None
+            view = camera = None
             try:
+                if cameras:
+                    from sim.faces.camera import CameraFace
+                    from sim.world.camera import task_target
+
+                    camera = CameraFace(session, keys, cameras, task_target(task), stop)
                 if foxglove is not None:
                     from sim.faces.foxglove import FoxgloveSettings, LiveView, policy_info_query, task_overlay
 
@@ -313,8 +339,10 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
                     recorder.follow()
                     if view is not None:
                         view.follow()
+                    if camera is not None:
+                        camera.follow()
                 else:
-                    faces = [recorder] + ([view] if view is not None else [])
+                    faces = [recorder] + [f for f in (view, camera) if f is not None]
                     node, robot_thread = _start_robot(session, keys, task, gui, pushes, teach, seed, stop,
                                                       robot_error, faces)
                 writer.log(0.0, "info", f"teleop recording ({'attached robot' if attach else 'own robot'}); {HELP}")
@@ -330,11 +358,14 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             except KeyboardInterrupt:
                 interrupted = True
             finally:
+                interrupted = interrupted or getattr(stop, "signal", None) is not None   # a SignalStop's
                 stop.set()
                 if robot_thread is not None:
                     robot_thread.join(30)
                 if view is not None:
                     view.close()
+                if camera is not None:
+                    camera.close()
                 recorder.close()
             if robot_error:
                 raise robot_error[0]
@@ -348,6 +379,7 @@ def teleop(out: str | Path, *, task: str | None = None, gui: bool = False, pushe
             status.out.flush()
         if handler is not None:
             logging.getLogger().handlers = saved_handlers
+            handler.close()
     return summary
 
 
@@ -451,9 +483,10 @@ def _keyboard_loop(term: Terminal, status: StatusLine, session, keys: Keys, reco
 
 def record_teleop(out: str | Path, demos: int, rate: float, seed: int, gui: bool,
                   zenoh_options: ZenohOptions | None = None, robot: str = DEFAULT_ROBOT,
-                  duration: float | None = None, task: str | None = None):
+                  duration: float | None = None, task: str | None = None, cameras: Sequence = (),
+                  stop: threading.Event | None = None):
     """Run the robot (real time, following ``<robot>/cmd/ee_velocity`` from any tool) and record
     ``demos`` episodes delimited by ``<robot>/episode`` events (or ``<robot>/episode/control``
     requests), sampling states at ``rate`` Hz: :func:`collect.teleop.teleop` without the keyboard."""
     return teleop(out, task=task, gui=gui, rate=rate, seed=seed, robot=robot, zenoh_options=zenoh_options,
-                  keyboard=False, demos=demos, duration=duration)
+                  keyboard=False, demos=demos, duration=duration, cameras=cameras, stop=stop)

@@ -67,7 +67,8 @@ def _positions(client: FoxgloveClient, got) -> np.ndarray:
 def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_twists():
     async def session(port, proc):
         c = await _connect(port, proc)
-        assert c.server_info["capabilities"] == ["clientPublish"] and "json" in c.server_info["supportedEncodings"]
+        assert set(c.server_info["capabilities"]) == {"clientPublish", "assets"}      # assets: the link meshes
+        assert "json" in c.server_info["supportedEncodings"]
         await c.wait_for_channels(TOPICS)
         await c.subscribe()
         before = await c.receive(1.5)
@@ -88,8 +89,9 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
     assert TOPICS - {"/panda/policy/info", "/log"} <= seen, f"no messages on {TOPICS - seen}"
 
     scene = [c.decode(r) for r in before if r.topic == "/panda/scene"]
-    arm = [e for s in scene for e in s.entities if e.id == "arm"]
-    assert arm and len(arm[-1].cylinders) >= 8 and arm[-1].frame_id == "world"     # the links, drawn
+    links = {e.id: e for s in scene for e in s.entities if e.id.startswith("link/")}
+    assert len(links) == 11 and all(e.frame_locked and e.frame_id == e.id[5:] and e.models[0].url.endswith(".glb")
+                                    for e in links.values())                     # the Panda's meshes, on /tf
     static = {e.id for s in scene for e in s.entities}
     assert {"table", "target", "ee_path", "push"} <= static
     target = [e for s in scene for e in s.entities if e.id == "target"][-1]
@@ -97,7 +99,7 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
     tf = [c.decode(r) for r in before if r.topic == "/tf"][-1]
     assert len(tf.transforms) == 13 and tf.transforms[-1].child_frame_id == "panda_grasptarget"
     metrics = [c.decode(r) for r in before if r.topic == "/panda/metrics"][-1]
-    assert metrics["distance"] > 0 and metrics["lyapunov"] is None          # no policy: no V(x)
+    assert metrics["distance"] > 0 and "lyapunov" not in metrics           # no policy: no V(x)
     # ≥ 30 Hz: states over the quiet second and a half
     st = _positions(c, before)
     rate = (len(st) - 1) / (st[-1, 0] - st[0, 0])
@@ -217,7 +219,7 @@ def test_serve_start_foxglove_shows_the_served_models_target_and_its_lyapunov_fu
         got, t_end = [], time.monotonic() + 60
         while time.monotonic() < t_end:         # until 3 s of served states were seen (the policy loads torch)
             got += await c.receive(0.5)
-            if sum(1 for r in got if r.topic == f"/{robot}/metrics" and c.decode(r)["lyapunov"] is not None) > 90:
+            if sum(1 for r in got if r.topic == f"/{robot}/metrics" and c.decode(r).get("lyapunov") is not None) > 90:
                 break
         await c.close()
         return c, got
@@ -229,7 +231,7 @@ def test_serve_start_foxglove_shows_the_served_models_target_and_its_lyapunov_fu
             p.terminate()
             p.wait(20)
     metrics = [c.decode(r) for r in got if r.topic == f"/{robot}/metrics"]
-    V = [m["lyapunov"] for m in metrics if m["lyapunov"] is not None]
+    V = [m["lyapunov"] for m in metrics if "lyapunov" in m]
     d = [m["distance"] for m in metrics]
     assert len(V) > 90 and V[-1] < V[0] and d[-1] < d[0]          # served: V(x) and distance fall
     info = [c.decode(r) for r in got if r.topic == f"/{robot}/policy/info"]

@@ -58,8 +58,11 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
     for tool, package in (("Xvfb", "xvfb"), ("xdotool", "xdotool"), ("import", "imagemagick"), ("tmux", "tmux")):
         _need(tool, package)
     n = _free_display()
+    # Xvfb's chatter goes to a file: a pipe nobody reads fills up and stops the X server (and every
+    # client waiting on it: the suite hung here in CI)
+    xvfb_log = open(tmp_path / "xvfb.log", "wb")
     xvfb = subprocess.Popen(["Xvfb", f":{n}", "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=xvfb_log)
     env = dict(os.environ, DISPLAY=f":{n}")
     out, robot = tmp_path / "mouse.mcap", f"gui{uuid.uuid4().hex[:6]}"
     tm = None
@@ -68,7 +71,7 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
             if os.path.exists(f"/tmp/.X11-unix/X{n}"):
                 break
             if xvfb.poll() is not None:
-                pytest.fail(f"Xvfb did not start: {xvfb.stderr.read().decode()[-500:]}")
+                pytest.fail(f"Xvfb did not start: {(tmp_path / 'xvfb.log').read_text(errors='replace')[-500:]}")
             time.sleep(0.05)
         tm = Tmux(f"DISPLAY=:{n} {sys.executable} -m collect.cli teleop -o {out} --gui --task reach "
                   f"--robot {robot} --listen tcp/127.0.0.1:{free_port()} --connect tcp/127.0.0.1:{free_port()}")
@@ -80,7 +83,8 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
         tm.wait_for(r"\[idle\].*teach on", 60)
 
         def xdo(*args: str) -> str:
-            return subprocess.run(["xdotool", *args], env=env, check=True, capture_output=True, text=True).stdout
+            return subprocess.run(["xdotool", *args], env=env, check=True, capture_output=True, text=True,
+                                  timeout=30).stdout
 
         window = xdo("search", "--name", "Bullet Physics").split()[0]
         tm.keys("Enter")
@@ -104,7 +108,11 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
         if tm is not None:
             tm.kill()
         xvfb.terminate()
-        xvfb.wait(10)
+        try:
+            xvfb.wait(10)
+        except subprocess.TimeoutExpired:
+            xvfb.kill()
+        xvfb_log.close()
     assert "EXIT=0" in final, final
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     shutil.copy(shot, ARTIFACTS / shot.name)
