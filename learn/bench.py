@@ -347,53 +347,141 @@ def run_fit_time(shapes: Sequence[str] | None = None, out_dir: str | Path = "ben
 
 
 # ---------------------------------------------------------------- periodic
-def run_periodic(out_dir: str | Path = "bench/results", preset_name: str = "fast", iterations: int | None = None,
-                 seed: int = 0, progress: bool = True, cases: Sequence[tuple[str, bool]] | None = None) -> dict:
-    """The periodic protocol over the synthetic cycles: ``cases`` of (name, lifted onto a dome);
-    default every planar cycle plus the bean and the (not star-shaped) horseshoe lifted (3-D)."""
-    from learn.cycles import CYCLES, make_cycle_demos, reference_cycle
+PERIODIC_SEEDS = (0, 1, 2, 3, 4)
+# the issue's bar for every run of every family: mean distance ≤ 1 % of the size, max ≤ 3 %, period
+# error ≤ 2 %, every random start reaches the cycle
+PERIODIC_TARGETS = {"cycle_mean_pct": 1.0, "cycle_max_pct": 3.0, "period_error_pct": 2.0, "reach_fraction": 1.0}
+
+
+def periodic_cases() -> list[tuple[str, bool]]:
+    """Every planar cycle of ``learn.cycles`` (the ones beyond unbending are expected to be refused by
+    the fit) plus the bean and the horseshoe lifted onto a dome (3-D)."""
+    from learn.cycles import CYCLES
+
+    return [(name, False) for name in CYCLES] + [("bean", True), ("horseshoe", True)]
+
+
+def _periodic_run(name: str, lifted: bool, seed: int, settings) -> dict:
+    """One fit of one family at one seed: the periodic protocol's figures, fit time, query time, and
+    the verdicts of the full and the fast ``learn check`` (which must never contradict each other)."""
+    from learn.check import check
+    from learn.cycles import make_cycle_demos, reference_cycle
+    from learn.demos import DemoError
     from learn.fit import fit, learned_cycle
 
-    cases = list(cases) if cases else [(name, False) for name in CYCLES] + [("bean", True), ("horseshoe", True)]
+    demos = make_cycle_demos(name, seed=seed, lifted=lifted)
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        motion = fit(demos, kind="periodic", settings=settings, seed=seed, progress=False, evaluate=False)
+    except DemoError as e:
+        return {"seed": seed, "refused": str(e)}
+    fit_s, fit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    cycle, period = learned_cycle(motion)
+    m = periodic_metrics(task_velocity(motion), cycle, period, reference_cycle(name, 2000, lifted=lifted),
+                         float(demos.meta["period"]))      # exact: the period the demos were made with
+    full, fast = check(motion), check(motion, fast=True)
+    return {"seed": seed, **m.to_dict(), "fit_s": fit_s, "fit_cpu_s": fit_cpu_s,
+            "train_s": float(motion.metadata["fit"]["train_seconds"]),
+            "query_us": query_us(motion, np.concatenate(demos.x)[::7]),
+            "maps": int(motion.field.settings.maps), "check_full": full.ok, "check_fast": fast.ok,
+            "checks_agree": bool(fast.ok or not full.ok),
+            "meets_targets": bool(all(m.to_dict()[k] <= v for k, v in PERIODIC_TARGETS.items() if k != "reach_fraction")
+                                  and m.reach_fraction >= PERIODIC_TARGETS["reach_fraction"])}
+
+
+def _periodic_family(runs: list[dict]) -> dict:
+    """A family over its seeds: the worst run on each figure, the median times."""
+    fitted = [r for r in runs if "refused" not in r]
+    out: dict[str, Any] = {"seeds": [r["seed"] for r in runs], "refused": len(runs) - len(fitted)}
+    if not fitted:
+        return out
+    for k in ("cycle_mean", "cycle_mean_pct", "cycle_max", "cycle_max_pct", "period_error_pct", "reach_time_median"):
+        out[k] = float(max(r[k] for r in fitted))                          # the worst seed
+    out["reach_fraction"] = float(min(r["reach_fraction"] for r in fitted))
+    for k in ("fit_s", "fit_cpu_s", "train_s", "query_us"):
+        out[k] = float(np.median([r[k] for r in fitted]))
+    out["size"], out["starts"] = fitted[0]["size"], fitted[0]["starts"]
+    out["meets_targets"] = sum(r["meets_targets"] for r in fitted)
+    out["check_full"] = sum(r["check_full"] for r in fitted)
+    out["checks_agree"] = bool(all(r["checks_agree"] for r in fitted))
+    return out
+
+
+def run_periodic(out_dir: str | Path = "bench/results", preset_name: str = "fast", iterations: int | None = None,
+                 seed: int = 0, progress: bool = True, cases: Sequence[tuple[str, bool]] | None = None,
+                 seeds: Sequence[int] = PERIODIC_SEEDS) -> dict:
+    """The periodic protocol over the synthetic cycles: ``cases`` of (name, lifted onto a dome), default
+    :func:`periodic_cases`, each at every seed of ``seeds`` (the demos' and the fit's). ``cycles``
+    holds each family's worst seed, ``runs`` every run. (``seed`` is kept for the runner's signature:
+    the seeds are ``seeds``.)"""
+    cases = list(cases) if cases else periodic_cases()
     settings = _settings(preset_name, iterations)
-    rows: dict[str, dict[str, float]] = {}
-    with Progress(len(cases), "bench periodic", enabled=progress) as bar:
+    runs: dict[str, list[dict]] = {}
+    with Progress(len(cases) * len(seeds), "bench periodic", enabled=progress) as bar:
         for name, lifted in cases:
             label = name + (" (3-D, on a dome)" if lifted else "")
-            demos = make_cycle_demos(name, seed=seed, lifted=lifted)
-            motion = fit(demos, kind="periodic", settings=settings, seed=seed, progress=False, evaluate=False)
-            cycle, period = learned_cycle(motion)
-            ref = reference_cycle(name, 2000, lifted=lifted)
-            ref_period = float(demos.meta["period"])       # exact: the period the demos were made with
-            m = periodic_metrics(task_velocity(motion), cycle, period, ref, ref_period)
-            rows[label] = {**m.to_dict(), "train_s": float(motion.metadata["fit"]["train_seconds"]),
-                           "query_us": query_us(motion, np.concatenate(demos.x)[::7])}
-            bar.update(1, postfix=f"{label}: {m.cycle_mean_pct:.2f}% reach {m.reach_fraction:.2f}")
-    keys = ("cycle_mean", "cycle_mean_pct", "cycle_max_pct", "period_error_pct", "reach_fraction",
-            "reach_time_median", "train_s", "query_us")
-    mean = {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}
-    result = {"protocol": "periodic-v1", "units": "m", "preset": preset_name, "settings": settings.to_dict(),
-              "seed": seed, "cycles": rows, "mean": mean, "machine": machine_info(),
-              "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            runs[label] = []
+            for s in seeds:
+                r = _periodic_run(name, lifted, int(s), settings)
+                runs[label].append(r)
+                bar.update(1, postfix=f"{label} s{s}: " + ("refused" if "refused" in r else
+                                                             f"{r['cycle_mean_pct']:.2f}% reach {r['reach_fraction']:.2f}"))
+                partial = _periodic_result(runs, preset_name, settings, seeds, False)
+                _write(out_dir, "periodic", partial, periodic_markdown(partial))     # survives an interrupt
+    result = _periodic_result(runs, preset_name, settings, seeds, True)
     _write(out_dir, "periodic", result, periodic_markdown(result))
     return result
 
 
+def _periodic_result(runs: dict, preset_name: str, settings, seeds: Sequence[int], complete: bool) -> dict:
+    cycles = {label: _periodic_family(rs) for label, rs in runs.items()}
+    fitted = [r for rs in runs.values() for r in rs if "refused" not in r]
+    keys = ("cycle_mean", "cycle_mean_pct", "cycle_max_pct", "period_error_pct", "reach_fraction",
+            "reach_time_median", "fit_s", "fit_cpu_s", "train_s", "query_us")
+    mean = {k: float(np.mean([r[k] for r in fitted])) for k in keys} if fitted else {}
+    return {"protocol": "periodic-v1", "complete": complete, "units": "m", "preset": preset_name,
+            "settings": settings.to_dict(), "seeds": [int(s) for s in seeds], "targets": PERIODIC_TARGETS,
+            "cycles": cycles, "runs": runs, "mean": mean,
+            "checks_agree": bool(all(r["checks_agree"] for r in fitted)),
+            "machine": machine_info(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
 def periodic_markdown(result: dict) -> str:
-    head = (f"### Periodic, synthetic cycles (size = larger bounding-box side; {next(iter(result['cycles'].values()))['starts']} "
-            f"random starts; preset `{result['preset']}`)\n\n")
-    lines = ["| cycle | size mm | mean dist mm (% size) | max dist mm (% size) | period err % | reached | "
-             "median reach s | train s | query µs |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, r in result["cycles"].items():
-        lines.append(f"| {name} | {1000 * r['size']:.0f} | {1000 * r['cycle_mean']:.2f} ({r['cycle_mean_pct']:.2f}%) | "
-                     f"{1000 * r['cycle_max']:.2f} ({r['cycle_max_pct']:.2f}%) | {r['period_error_pct']:.1f} | "
-                     f"{r['reach_fraction']:.2f} | {r['reach_time_median']:.2f} | {r['train_s']:.1f} | {r['query_us']:.1f} |")
-    m = result["mean"]
-    lines.append(f"| **mean** | | {1000 * m['cycle_mean']:.2f} ({m['cycle_mean_pct']:.2f}%) | ({m['cycle_max_pct']:.2f}%) | "
-                 f"{m['period_error_pct']:.1f} | {m['reach_fraction']:.2f} | {m['reach_time_median']:.2f} | "
-                 f"{m['train_s']:.1f} | {m['query_us']:.1f} |")
-    return head + "\n".join(lines)
+    seeds = ",".join(str(s) for s in result["seeds"])
+    starts = next((c["starts"] for c in result["cycles"].values() if "starts" in c), 100)
+    t = result["targets"]
+    head = (f"### Periodic, synthetic cycles (size = larger bounding-box side; {starts} random starts; seeds {seeds}; "
+            f"preset `{result['preset']}`{'' if result.get('complete', True) else '; INCOMPLETE'})\n\n"
+            f"Per family, the worst seed on each figure (median of the times). Targets for every run: mean ≤ "
+            f"{t['cycle_mean_pct']:g} %, max ≤ {t['cycle_max_pct']:g} %, period error ≤ {t['period_error_pct']:g} %, "
+            f"all starts reach. `checks`: runs the full `learn check` passes, and whether the fast one never "
+            f"refused a model the full one passed.\n\n")
+    lines = ["| cycle | size mm | worst mean dist mm (% size) | worst max dist mm (% size) | worst period err % | "
+             "min reached | runs meeting targets | checks (full pass, agree) | fit s (CPU) | query µs |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, c in result["cycles"].items():
+        n = len(c["seeds"])
+        if "cycle_mean" not in c:
+            lines.append(f"| {name} | | refused by the fit ({c['refused']}/{n}) | | | | 0/{n} | | | |")
+            continue
+        refused = f", {c['refused']} refused" if c["refused"] else ""
+        lines.append(f"| {name} | {1000 * c['size']:.0f} | {1000 * c['cycle_mean']:.2f} ({c['cycle_mean_pct']:.2f}%) | "
+                     f"{1000 * c['cycle_max']:.2f} ({c['cycle_max_pct']:.2f}%) | {c['period_error_pct']:.2f} | "
+                     f"{c['reach_fraction']:.2f} | {c['meets_targets']}/{n}{refused} | {c['check_full']}/{n}, "
+                     f"{'yes' if c['checks_agree'] else 'NO'} | {c['fit_s']:.1f} ({c['fit_cpu_s']:.1f}) | {c['query_us']:.1f} |")
+    per = ["", "#### Every run", "",
+           "| cycle | seed | mean % | max % | period err % | reached | maps | full check | fast check | fit s (CPU) | query µs |",
+           "|---|---:|---:|---:|---:|---:|---:|---|---|---:|---:|"]
+    for name, rs in result["runs"].items():
+        for r in rs:
+            if "refused" in r:
+                per.append(f"| {name} | {r['seed']} | refused: {r['refused'][:120]} | | | | | | | | |")
+                continue
+            per.append(f"| {name} | {r['seed']} | {r['cycle_mean_pct']:.2f} | {r['cycle_max_pct']:.2f} | "
+                       f"{r['period_error_pct']:.2f} | {r['reach_fraction']:.2f} | {r['maps']} | "
+                       f"{'pass' if r['check_full'] else 'FAIL'} | {'pass' if r['check_fast'] else 'FAIL'} | "
+                       f"{r['fit_s']:.1f} ({r['fit_cpu_s']:.1f}) | {r['query_us']:.1f} |")
+    return head + "\n".join(lines + per)
 
 
-
-__all__ = ["run_lasa", "run_peers", "run_seeds", "run_fit_time", "compare_with_peers", "load_peers", "run_periodic", "lasa_markdown", "periodic_markdown", "machine_info", "query_us"]
+__all__ = ["run_lasa", "run_peers", "run_seeds", "run_fit_time", "compare_with_peers", "load_peers", "run_periodic", "periodic_cases", "lasa_markdown", "periodic_markdown", "machine_info", "query_us"]

@@ -19,7 +19,7 @@ def test_lasa_suite_writes_json_and_markdown(tmp_path):
 
 
 def test_periodic_suite(tmp_path):
-    r = run_periodic(out_dir=tmp_path, iterations=3, progress=False, cases=[("ellipse", False)])
+    r = run_periodic(out_dir=tmp_path, iterations=3, progress=False, cases=[("ellipse", False)], seeds=(0,))
     assert set(r["cycles"]) == {"ellipse"} and 0 <= r["cycles"]["ellipse"]["reach_fraction"] <= 1
     assert (tmp_path / "periodic.md").read_text().count("|") > 20
     assert json.loads((tmp_path / "periodic.json").read_text())["cycles"]["ellipse"]["starts"] == 100
