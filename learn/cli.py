@@ -110,9 +110,11 @@ def cmd_fit(a: argparse.Namespace) -> int:
         raise UsageError(f"{out}: is a directory; -o wants a model file name")
     if not out.parent.exists():
         raise UsageError(f"{out.parent}: output directory does not exist")
-    from collect.ros2bag import BagSelection
+    bag = None
+    if not a.source.startswith(("lasa:", "cycle:")):   # collect's ROS 2 readers only for a file (0.13 s to import)
+        from collect.ros2bag import BagSelection
 
-    bag = BagSelection(topic=a.topic, child_frame=a.child_frame, episodes_topic=a.episodes_topic, gap=a.gap)
+        bag = BagSelection(topic=a.topic, child_frame=a.child_frame, episodes_topic=a.episodes_topic, gap=a.gap)
     demos = load_demos(a.source, include_aborted=a.include_aborted, bag=bag)   # bad input fails here, before torch
     if demos.meta.get("skipped"):
         print(f"note: {demos.meta['skipped']}", file=sys.stderr)

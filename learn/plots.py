@@ -95,10 +95,13 @@ def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = N
     if plane:
         name += f" [{plane}]"
     ax.set_title(f"{name} — {motion.kind}{slice_note}", color="white", fontsize=10)
-    leg = ax.legend(loc="best", fontsize=7, facecolor="black", edgecolor="gray")
+    # the legend in a row under the plot: loc="best" searched every streamline for a free spot (0.6 s
+    # of a 4 s `learn fit`) and still covered the field
+    leg = fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, facecolor="black",
+                     edgecolor="gray")
     for t in leg.get_texts():
         t.set_color("white")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     path = Path(path)
     fig.savefig(path, facecolor="black")
     return path
