@@ -80,8 +80,10 @@ def split_name(train: Sequence[int] | None) -> str:
 
 def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/results", scale: float = 1.0,
              preset_name: str = "fast", iterations: int | None = None, seed: int = 0,
-             progress: bool = True, train_demos: Sequence[int] | None = None, name: str | None = None) -> dict:
-    """Protocol lasa-v1 over ``shapes`` (default all 30): per-shape and mean figures, raw mm.
+             progress: bool = True, train_demos: Sequence[int] | None = None, name: str | None = None,
+             checks: bool = True) -> dict:
+    """Protocol lasa-v1 over ``shapes`` (default all 30): per-shape and mean figures, raw mm; with
+    ``checks`` also each model's full and fast ``learn check`` verdicts (~5 s a shape).
 
     ``train_demos``: fit on these demos only and score the others (held out); default all 7 train
     and all 7 are scored. Written to ``<name>.json/.md`` (default ``lasa`` or ``lasa_heldout``).
@@ -105,8 +107,9 @@ def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/r
             cpu = time.process_time() - t0
             m = discrete_metrics(task_velocity(motion), [demos.x[i] for i in test], [demos.t[i] for i in test],
                                  motion.target_task, scale=scale, tol=1.0)
+            verdicts = _check_verdicts(motion) if checks else {}
             rows[shape] = {"sea": m.sea, "vrmse": m.vrmse, "dtwd": m.dtwd, "final_error": m.final_error,
-                           "convergence": m.convergence,
+                           "convergence": m.convergence, **verdicts,
                            "train_s": float(motion.metadata["fit"]["train_seconds"]), "train_cpu_s": cpu,
                            "iterations": int(motion.metadata["fit"].get("iterations", 0)),
                            "query_us": query_us(motion, np.concatenate(demos.x)[::7])}
@@ -116,6 +119,15 @@ def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/r
     result = _lasa_result(rows, scale, preset_name, settings, seed, True, train_demos, out_dir)
     _write(out_dir, name, result, lasa_markdown(result))
     return result
+
+
+def _check_verdicts(motion) -> dict:
+    """The full and the fast ``learn check`` on one model: the fast one must never refuse a model the
+    full one passes (what a policy runs before it swaps a model in)."""
+    from learn.check import check
+
+    full, fast = check(motion).ok, check(motion, fast=True).ok
+    return {"check_full": full, "check_fast": fast, "checks_agree": bool(fast or not full)}
 
 
 def _lasa_result(rows: dict, scale: float, preset_name: str, settings, seed: int, complete: bool,
@@ -163,6 +175,12 @@ def lasa_markdown(result: dict) -> str:
     lines += [row(n, r) for n, r in result["shapes"].items()]
     lines.append(row("**mean**", result["mean"]))
     m = result["machine"]
+    checked = [r for r in result["shapes"].values() if "check_full" in r]
+    if checked:
+        lines.append(f"\n`learn check`: the full check passes {sum(r['check_full'] for r in checked)} of "
+                     f"{len(checked)} models, the fast one {sum(r['check_fast'] for r in checked)}; the fast one "
+                     f"refused a model the full one passed: "
+                     f"{'never' if all(r['checks_agree'] for r in checked) else 'YES — a contradiction'}.")
     foot = (f"\nmedian train {result['median_train_s']:.2f} s wall, median query {result['median_query_us']:.1f} µs, "
             f"min convergence {result['min_convergence']:.2f}; {m['cores']} cores, load average {m.get('load', '?')}.")
     if peers:
