@@ -17,11 +17,12 @@ kinds; it is judged (``SPEED_LIMIT``) only for point-to-point models, whose spee
 construction — a periodic model's pull towards the cycle is bounded too, but serving clamps anyway.
 
 ``fast=True`` is what a policy runs before it swaps a model in: a **sound subset** of the full
-check, so that a model the full check passes is never refused by it. Every test it makes, the full
-check makes too, the same way: its box samples are the first 10 000 of the full check's stream (its
-near-target samples are the same 2000), its grid starts are every third of the full 10-per-axis
-grid (4 per axis, corners included), integrated with the same step and horizon, and its 20 random
-cycle starts are the first 20 of the full check's 100. It stops at the first batch of 2000 samples
+check, so that a model the full check passes (at its default 100 000 samples, or any number from
+10 000 up) is never refused by it. Every test it makes, the full check makes too, the same way: its
+box samples are the first 10 000 of the full check's stream (its near-target samples are the same
+2000), its grid starts are every third of the full 10-per-axis grid (4 per axis, corners included),
+integrated with the same step and horizon, and its 20 random cycle starts are the first 20 of the
+full check's 100. It stops at the first batch of 2000 samples
 that fails a row, and skips the rollouts once refused: a bad model is refused in milliseconds.
 """
 
