@@ -65,7 +65,9 @@ def fit_table(motion, model_path: str) -> str:
         return None if m.get(key) is None else m[key] * to_mm ** power
 
     rows = [("model", f"{model_path} ({motion.kind}, {md['dims']['task']}-D task, {u})"),
-            ("train s", _fmt(fitinfo.get("train_seconds"), ".1f") + f"  ({fitinfo.get('iterations', '?')} iterations)"),
+            ("train s", _fmt(fitinfo.get("train_seconds"), ".1f")
+             + (f"  ({fitinfo['iterations']} iterations)" if fitinfo.get("iterations") else
+                f"  (closed form, {_fmt(fitinfo.get('cpu_seconds'), '.1f')} s CPU)" if "iterations" in fitinfo else "")),
             ("loss", _fmt(fitinfo.get("loss"), ".3e"))]
     if motion.kind == "discrete":
         rows += [("SEA", f"{_fmt(mm('sea', 2))} {du}²"), ("Vrmse", f"{_fmt(mm('vrmse'))} {du}/s"),
