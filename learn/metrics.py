@@ -352,6 +352,9 @@ class PeriodicMetrics:
         return asdict(self)
 
 
+REACH_CHUNK = 50           # RK4 steps between the reach tests of cycle_reach
+
+
 def cycle_reach(velocity: VelocityFn, learned: np.ndarray, reference: np.ndarray, period: float,
                 n_starts: int = 100, tol_frac: float = 0.01, periods: float = 10.0,
                 steps_per_period: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -361,18 +364,38 @@ def cycle_reach(velocity: VelocityFn, learned: np.ndarray, reference: np.ndarray
     mid, half = 0.5 * (lo + hi), (hi - lo)        # box doubled in width about the centre
     rng = np.random.default_rng(seed)
     starts = mid + (rng.random((n_starts, lo.shape[0])) - 0.5) * 2.0 * half
+    from scipy.spatial import cKDTree
+
     dt = period / steps_per_period
     steps = int(periods * steps_per_period)
+    tree = cKDTree(resample_closed(learned, size / 4000.0))
+    reached, first = np.zeros(n_starts, dtype=bool), np.full(n_starts, np.inf)
+
+    def test(rows: np.ndarray, row0: int, idx: np.ndarray) -> np.ndarray:
+        """Mark the starts ``idx`` whose states ``rows`` (R, L, d) (steps row0 ...) come within the
+        tolerance; returns which of them must go on (not reached, still finite)."""
+        flat = rows.reshape(-1, rows.shape[-1])
+        finite = np.isfinite(flat).all(axis=1)
+        dist = np.full(len(flat), np.inf)
+        dist[finite] = tree.query(flat[finite])[0]
+        within = dist.reshape(rows.shape[:2]) <= tol_frac * size
+        hit = within.any(axis=0)
+        first[idx[hit]] = (row0 + within[:, hit].argmax(axis=0)) * dt
+        reached[idx[hit]] = True
+        return ~hit & np.isfinite(rows[-1]).all(axis=1)
+
+    # integrated in chunks, a start dropped once it has reached the cycle (or left the finite
+    # numbers): each start's states are the same as in one long integration, so are its verdict and
+    # its first time within — it only saves the steps after it got there
+    live = np.arange(n_starts)
     with np.errstate(all="ignore"):
-        traj = rk4(velocity, starts, np.full(steps, dt))
-    dense = resample_closed(learned, size / 4000.0)
-    flat = traj.reshape(-1, traj.shape[-1])
-    finite = np.isfinite(flat).all(axis=1)
-    dist = np.full(len(flat), np.inf)
-    dist[finite] = curve_distances(flat[finite], dense)
-    within = dist.reshape(traj.shape[0], traj.shape[1]) <= tol_frac * size
-    reached = within.any(axis=0)
-    first = np.where(reached, within.argmax(axis=0) * dt, np.inf)
+        go = test(starts[None], 0, live)
+        x, live, done = starts[go], live[go], 0
+        while done < steps and len(live):
+            k = min(REACH_CHUNK, steps - done)
+            traj = rk4(velocity, x, np.full(k, dt))[1:]
+            go = test(traj, done + 1, live)
+            x, live, done = traj[-1][go], live[go], done + k
     return reached, first
 
 

@@ -140,3 +140,25 @@ def test_periodic_metrics_on_a_hopf_oscillator():
     assert m.cycle_mean < 1e-3 and m.period_error == pytest.approx(0.1)
     assert m.period_error_pct == pytest.approx(100 * 0.1 / 1.1)
     assert m.reach_fraction == 1.0 and 0 <= m.reach_time_median <= m.reach_time_max < 10
+
+
+def test_cycle_reach_stops_a_start_once_there_with_the_verdicts_and_times_of_one_long_integration():
+    """A Hopf oscillator (r' = r(1 − r²), θ' = 2π): every start but the centre reaches the unit circle.
+    The chunked, early-stopping reach equals the brute force: all steps, every state tested."""
+    from learn.rollout import rk4
+
+    def hopf(x):
+        r2 = (x * x).sum(1, keepdims=True)
+        return x * (1 - r2) + 2 * np.pi * x[:, ::-1] * np.array([-1.0, 1.0])
+
+    circle = np.stack([np.cos(np.linspace(0, 2 * np.pi, 400, endpoint=False)),
+                       np.sin(np.linspace(0, 2 * np.pi, 400, endpoint=False))], 1)
+    for field, periods in ((hopf, 10.0), (hopf, 0.3), (lambda x: np.zeros_like(x), 10.0)):
+        reached, first = M.cycle_reach(field, circle, circle, 1.0, n_starts=30, periods=periods)
+        starts = np.array([0.0, 0.0]) + (np.random.default_rng(0).random((30, 2)) - 0.5) * 2.0 * 2.0
+        traj = rk4(field, starts, np.full(int(periods * 200), 1.0 / 200))
+        d = M.curve_distances(traj.reshape(-1, 2), M.resample_closed(circle, 2.0 / 4000)).reshape(traj.shape[:2])
+        within = d <= 0.01 * 2.0
+        np.testing.assert_array_equal(reached, within.any(0))
+        np.testing.assert_array_equal(first, np.where(within.any(0), within.argmax(0) * (1.0 / 200), np.inf))
+    assert M.cycle_reach(hopf, circle, circle, 1.0, n_starts=30)[0].all()
