@@ -472,8 +472,9 @@ def periodic_markdown(result: dict) -> str:
             f"preset `{result['preset']}`{'' if result.get('complete', True) else '; INCOMPLETE'})\n\n"
             f"Per family, the worst seed on each figure (median of the times). Targets for every run: mean ≤ "
             f"{t['cycle_mean_pct']:g} %, max ≤ {t['cycle_max_pct']:g} %, period error ≤ {t['period_error_pct']:g} %, "
-            f"all starts reach. `checks`: runs the full `learn check` passes, and whether the fast one never "
-            f"refused a model the full one passed.\n\n")
+            f"all starts reach (worst over the fitted seeds; a refused fit counts as not meeting them). `checks`: "
+            f"fitted models the full `learn check` passes, and whether the fast one never refused a model the full "
+            f"one passed.\n\n")
     lines = ["| cycle | size mm | worst mean dist mm (% size) | worst max dist mm (% size) | worst period err % | "
              "min reached | runs meeting targets | checks (full pass, agree) | fit s (CPU) | query µs |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -482,10 +483,10 @@ def periodic_markdown(result: dict) -> str:
         if "cycle_mean" not in c:
             lines.append(f"| {name} | | refused by the fit ({c['refused']}/{n}) | | | | 0/{n} | | | |")
             continue
-        refused = f", {c['refused']} refused" if c["refused"] else ""
+        refused, fitted = (f", {c['refused']} refused" if c["refused"] else ""), n - c["refused"]
         lines.append(f"| {name} | {1000 * c['size']:.0f} | {1000 * c['cycle_mean']:.2f} ({c['cycle_mean_pct']:.2f}%) | "
                      f"{1000 * c['cycle_max']:.2f} ({c['cycle_max_pct']:.2f}%) | {c['period_error_pct']:.2f} | "
-                     f"{c['reach_fraction']:.2f} | {c['meets_targets']}/{n}{refused} | {c['check_full']}/{n}, "
+                     f"{c['reach_fraction']:.2f} | {c['meets_targets']}/{n}{refused} | {c['check_full']}/{fitted}, "
                      f"{'yes' if c['checks_agree'] else 'NO'} | {c['fit_s']:.1f} ({c['fit_cpu_s']:.1f}) | {c['query_us']:.1f} |")
     per = ["", "#### Every run", "",
            "| cycle | seed | mean % | max % | period err % | reached | maps | full check | fast check | fit s (CPU) | query µs |",
