@@ -7,7 +7,7 @@ where the stability conditions are scale-free, over a box 10× the data's extent
 Point-to-point: on ≥ 10⁵ uniform samples plus 2000 samples close to the target (|z| from 1e-6 to 1e-2):
 V > 0, V̇ = ∇V·ż < 0 and ∇V·z > 0 (no spurious critical point of V); ż(target) = 0; speed finite and
 at most ``SPEED_LIMIT``× the fastest demonstrated speed; every start of the lasa-v1 grid ends within
-1 mm of the target after ``CHECK_HORIZON`` (20) mean demo durations.
+1 mm of the target after ``CHECK_HORIZON`` (20) mean demo durations, integrated with lasa-v1's step.
 
 Periodic: V̇ ≤ 0 on the samples; ∇g ≠ 0 on them (no equilibrium but the centre) and, when g is
 warped, det ∂Φ/∂y > 0 (Φ a diffeomorphism: the guarantee of ``learn.periodic``); no equilibrium on
@@ -46,7 +46,9 @@ CHECK_HORIZON = 20.0        # grid starts integrated for this many mean demo dur
 
 NEAR_TARGET = 2000          # samples close to the target (point-to-point), both forms
 GRID = 10                   # grid starts per axis (point-to-point), the full form
-MAX_STEPS = 500             # RK4 steps per 5 demo durations of the grid rollout, both forms
+MAX_STEPS = 1000            # RK4 steps per 5 demo durations of the grid rollout, both forms: lasa-v1's
+                            # step (at 500, RK4's step of 10 LASA demo steps left one JShape_2 start
+                            # oscillating 7 mm from the target; it converges at this step and finer)
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,7 @@ def _grid_row(motion: LearnedMotion, report: CheckReport, size: CheckSize) -> No
     tol = one_mm(motion.metadata.get("units"), motion.scale)
     conv = box_convergence(task_velocity(motion), lo, hi, duration, dt, motion.target_task, tol=tol,
                            horizon_factor=CHECK_HORIZON, max_steps=MAX_STEPS,
-                           starts=check_starts(lo, hi, size))   # 2000 RK4 steps at most
+                           starts=check_starts(lo, hi, size))   # 4000 RK4 steps at most
     report.add("grid convergence", f"{100 * conv.fraction:.1f}% of {conv.starts}",
                f"100% within {tol:g} {motion.metadata.get('units') or ''}".rstrip(), conv.fraction == 1.0)
 
