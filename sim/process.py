@@ -18,8 +18,10 @@ which means "forever"). So no thread of ours ever receives them:
 - a second signal exits at once (status 128 + signal; files may be incomplete), and a process still
   alive ``force_after`` s after the first one says so and exits (status 1): the last-resort bound.
 
-Child processes inherit the blocked mask: a node that starts one must unblock the two signals in it
-(none does today).
+Child processes inherit the blocked mask; the one child a node starts (the camera process) ignores both
+signals and ends when its pipe closes. Starting it goes through :func:`signal_mask_kept`: multiprocessing
+starts its resource tracker with SIGINT/SIGTERM blocked and then *unblocks* them in the calling thread,
+which put the tick's thread back in reach of the signal (a ``sim run --camera`` stop hung, 2 of 4).
 
 **Memory** (:func:`return_large_blocks_to_the_os`) fixes glibc's mmap threshold at its default (128 KiB).
 glibc otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
@@ -132,6 +134,17 @@ def stop_on_signals(name: str, force_after: float = FORCE_AFTER) -> Iterator[Sig
         for s, h in old_handlers.items():
             signal.signal(s, h)
         signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+
+
+@contextmanager
+def signal_mask_kept() -> Iterator[None]:
+    """Run the block with this thread's signal mask restored after it, whatever the block did to it
+    (multiprocessing's process start unblocks SIGINT/SIGTERM in the thread that calls it)."""
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, ())
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def return_large_blocks_to_the_os() -> bool:

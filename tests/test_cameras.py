@@ -275,3 +275,26 @@ def test_sim_run_with_cameras_ends_promptly_and_its_camera_process_with_it():
     assert proc.returncode == 0 and summary["ticks"] == 3000 and summary["cameras"]["wrist"]["images"] > 0
     assert time.monotonic() - ended < 2.0
     assert not os.path.exists(f"/proc/{child}") or "zombie" in open(f"/proc/{child}/status").read().lower()
+
+
+def test_starting_the_camera_process_keeps_the_callers_signals_blocked():
+    """A node blocks SIGINT/SIGTERM in every thread (sim.process.stop_on_signals); multiprocessing's start
+    unblocks them in the calling thread (its resource tracker), which let a stop hang the tick's wait."""
+    import signal
+
+    from sim.faces.camera import RenderProcess
+
+    seen: dict = {}
+
+    def start_blocked():
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        proc = RenderProcess([parse_camera_spec("scene:64x48@5")])
+        try:
+            seen["mask"] = signal.pthread_sigmask(signal.SIG_BLOCK, ())
+        finally:
+            proc.kill()
+
+    t = threading.Thread(target=start_blocked)
+    t.start()
+    t.join(120)
+    assert {signal.SIGINT, signal.SIGTERM} <= seen["mask"], seen

@@ -355,12 +355,14 @@ def test_hostile_model_puts_are_refused_and_the_old_model_keeps_serving(loop, mo
     bad = model_paths(tmp_path / "hostile", failing)
     raw = [b"\xff\xfe", b"", b"a\x00b", b"x" * 100_000]
     with caplog.at_level("WARNING", logger="serve.policy"):
+        # BLOCK: zenoh's default drops a put when its queue is congested (the 100 kB one went, on a busy machine)
         for _, path in bad:
-            robot.session.put(KEYS.policy_model, path.encode())
+            robot.session.put(KEYS.policy_model, path.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
         for payload in raw:
-            robot.session.put(KEYS.policy_model, payload)
+            robot.session.put(KEYS.policy_model, payload, congestion_control=zenoh.CongestionControl.BLOCK)
         x = TARGET + np.array([0.05, 0.0, 0.0])
-        answers, _ = _answers_until(robot, x, lambda: node.stats.model_errors >= len(bad) + len(raw), 0)
+        # twelve loads, each refused after its own checks: seconds apiece on a loaded machine (waits for the count)
+        answers, _ = _answers_until(robot, x, lambda: node.stats.model_errors >= len(bad) + len(raw), 0, timeout=90.0)
     info = query_info(robot.session, ROBOT)
     assert info["model_errors"] == len(bad) + len(raw) and info["model_swaps"] == 0
     assert info["model"]["path"] == str(node.settings.model_path)

@@ -38,6 +38,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from sim.bus.messages import Keys, RobotState
+from sim.process import signal_mask_kept
 from sim.supervisor import supervise
 from sim.world.camera import CameraSpec, CameraSpecError, parse_camera_spec, serve_renders
 
@@ -91,7 +92,8 @@ class RenderProcess:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(target=serve_renders, args=(child, self.cameras, self.target, self.nice),
                                  name="camera-render", daemon=True)
-        proc.start()
+        with signal_mask_kept():            # the tick's thread must stay out of reach of SIGINT/SIGTERM
+            proc.start()
         child.close()
         self.proc, self.conn = proc, parent
         t_end = time.monotonic() + START_TIMEOUT
