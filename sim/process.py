@@ -101,7 +101,9 @@ class _SignalTaker:
                 info = signal.sigtimedwait(STOP_SIGNALS, _POLL)
             except InterruptedError:               # another signal's handler ran meanwhile
                 continue
-            if info is not None and not self.closed.is_set():
+            # CPython <= 3.12 returns an unfilled siginfo (a garbage si_signo) when the wait is interrupted
+            # just as its timeout runs out — a Ctrl-Z and fg, a debugger attaching: not a stop signal
+            if info is not None and info.si_signo in STOP_SIGNALS and not self.closed.is_set():
                 self.take(info.si_signo)
 
 

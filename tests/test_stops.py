@@ -75,6 +75,16 @@ with stop_on_signals("stuck", force_after=float(sys.argv[1])) as stop:
 """
 
 
+SLEEPER = """
+import signal
+from sim.process import stop_on_signals
+with stop_on_signals("sleeper") as stop:
+    print("up", flush=True)
+    stop.wait()
+    print("stopped by", signal.Signals(stop.signal).name, flush=True)
+"""
+
+
 def _stuck(force_after: float) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-c", STUCK, str(force_after)], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
@@ -98,3 +108,24 @@ def test_a_second_signal_exits_at_once_and_a_stuck_shutdown_is_ended():
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=10)
     assert p.returncode == 1 and "still running 1 s after SIGTERM: exiting now" in err, (p.returncode, err)
+
+
+def test_a_stop_after_ctrl_z_and_fg_is_still_taken():
+    """A process stopped (Ctrl-Z: SIGTSTP/SIGSTOP) for longer than the signal thread's poll and continued (fg:
+    SIGCONT) interrupts that thread's wait just as its timeout runs out, when CPython <= 3.12 hands back an
+    unfilled siginfo: the signal thread must live on, and a Ctrl-C after it still stop the process."""
+    p = subprocess.Popen([sys.executable, "-c", SLEEPER], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stdout.readline() == "up\n"
+    for _ in range(3):
+        p.send_signal(signal.SIGSTOP)
+        time.sleep(0.5)                          # longer than sim.process._POLL
+        p.send_signal(signal.SIGCONT)
+        time.sleep(0.1)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    try:
+        out, err = p.communicate(timeout=10)
+    finally:
+        p.kill()
+    assert p.returncode == 0 and out.strip() == "stopped by SIGINT", (p.returncode, out, err)
+    assert time.monotonic() - t0 < BOUND_S and "Traceback" not in err, err

@@ -33,11 +33,20 @@ WINDOW = (1024, 768)          # PyBullet's default window size
 FOV_DEG = 90.0                # vertical field of view of PyBullet's GUI camera (its projection matrix)
 
 
-def _free_display() -> int:
-    for n in range(90, 400):
-        if not os.path.exists(f"/tmp/.X11-unix/X{n}") and not os.path.exists(f"/tmp/.X{n}-lock"):
-            return n
-    raise AssertionError("no free X display number")
+def _start_xvfb(log_path: Path) -> tuple[subprocess.Popen, int]:
+    """Xvfb on a display number it picks itself (``-displayfd``: no race with another X server starting
+    at the same time, no stale socket files to guess from); (process, display number) once it listens."""
+    r, w = os.pipe()
+    with open(log_path, "wb") as log:     # its chatter to a file: a pipe nobody reads stops the X server
+        xvfb = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
+                                stdout=subprocess.DEVNULL, stderr=log, pass_fds=(w,))
+    os.close(w)
+    with os.fdopen(r) as f:               # Xvfb writes the number once it accepts connections
+        line = f.readline()
+    if not line.strip().isdigit():
+        xvfb.kill()
+        pytest.fail(f"Xvfb did not start: {log_path.read_text(errors='replace')[-500:]}")
+    return xvfb, int(line)
 
 
 def _project(points: np.ndarray) -> np.ndarray:
@@ -57,22 +66,11 @@ def _project(points: np.ndarray) -> np.ndarray:
 def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows_the_drag(tmp_path):
     for tool, package in (("Xvfb", "xvfb"), ("xdotool", "xdotool"), ("import", "imagemagick"), ("tmux", "tmux")):
         _need(tool, package)
-    n = _free_display()
-    # Xvfb's chatter goes to a file: a pipe nobody reads fills up and stops the X server (and every
-    # client waiting on it: the suite hung here in CI)
-    xvfb_log = open(tmp_path / "xvfb.log", "wb")
-    xvfb = subprocess.Popen(["Xvfb", f":{n}", "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=xvfb_log)
+    xvfb, n = _start_xvfb(tmp_path / "xvfb.log")
     env = dict(os.environ, DISPLAY=f":{n}")
     out, robot = tmp_path / "mouse.mcap", f"gui{uuid.uuid4().hex[:6]}"
     tm = None
     try:
-        for _ in range(100):
-            if os.path.exists(f"/tmp/.X11-unix/X{n}"):
-                break
-            if xvfb.poll() is not None:
-                pytest.fail(f"Xvfb did not start: {(tmp_path / 'xvfb.log').read_text(errors='replace')[-500:]}")
-            time.sleep(0.05)
         tm = Tmux(f"DISPLAY=:{n} {sys.executable} -m collect.cli teleop -o {out} --gui --task reach "
                   f"--robot {robot} --listen tcp/127.0.0.1:{free_port()} --connect tcp/127.0.0.1:{free_port()}")
         screen = tm.wait_for(r"gripper is at pixel \(\d+, \d+\)", 120)
@@ -112,7 +110,6 @@ def test_a_person_drags_the_gripper_with_the_mouse_and_the_recorded_path_follows
             xvfb.wait(10)
         except subprocess.TimeoutExpired:
             xvfb.kill()
-        xvfb_log.close()
     assert "EXIT=0" in final, final
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     shutil.copy(shot, ARTIFACTS / shot.name)
