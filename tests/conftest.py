@@ -74,3 +74,11 @@ def pytest_runtest_call(item):
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_teardown(item):
     yield from _bounded("teardown")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The mouse test (PyBullet's window under Xvfb, driven by xdotool) runs first, in a fresh test process:
+    late in the suite its X server stopped answering xdotool (3 of 3 full runs, one of them a fresh-clone CI
+    run alone on the machine) while it passed every run alone (14 of 14); the cause is not found yet."""
+    first = [it for it in items if it.path.name == "test_teleop_gui.py"]
+    items[:] = first + [it for it in items if it.path.name != "test_teleop_gui.py"]
