@@ -21,7 +21,7 @@ which means "forever"). So no thread of ours ever receives them:
 Child processes inherit the blocked mask; the one child a node starts (the camera process) ignores both
 signals and ends when its pipe closes. Starting it goes through :func:`signal_mask_kept`: multiprocessing
 starts its resource tracker with SIGINT/SIGTERM blocked and then *unblocks* them in the calling thread,
-which put the tick's thread back in reach of the signal (a ``sim run --camera`` stop hung, 2 of 4).
+which would put the tick's thread back in reach of the signals.
 
 **Memory** (:func:`return_large_blocks_to_the_os`) fixes glibc's mmap threshold at its default (128 KiB).
 glibc otherwise raises the threshold each time a large block is freed (up to 32 MiB), after which large
