@@ -242,6 +242,7 @@ class RobotNode:
         self.teaching = False                               # this tick: the arm yields to the hand
         self._teacher = TeachingController(self.panda)
         self.sources = NameBook()
+        self._stall_told = False                            # a teleop stall said since the stream last stopped
         self.stats = {"ticks": 0, "commands": 0, "malformed": 0, "late": 0, "lost": 0,
                       "timeouts": 0, "holds": 0, "overruns": 0, "sources": self.sources.counts}
 
@@ -494,8 +495,14 @@ class RobotNode:
             self.limiter.reset()
             self.stats["holds"] += 1
             if latest is not None:
-                log.log(_hold_notice_level(latest.cmd, self.teach_when_idle),
-                        "command older than %.0f ms: %s", 1e3 * s.deadline,
+                level = _hold_notice_level(latest.cmd, self.teach_when_idle)
+                # a stream stalling mid-press (a loaded machine) is news once per press, not at every stall:
+                # told again only after the stream came to a stop (a release holds at debug level)
+                if level == logging.INFO:
+                    level, self._stall_told = (logging.DEBUG if self._stall_told else level), True
+                elif level == logging.DEBUG:
+                    self._stall_told = False
+                log.log(level, "command older than %.0f ms: %s", 1e3 * s.deadline,
                         "teaching mode" if self.teach_when_idle else "holding still")
         elif self.teaching:
             self.controller.reset(posture=True)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from sim.bus.messages import Keys, RobotState, VelocityCommand, WrenchStamped
+from sim.bus.messages import KEYBOARD_SOURCE, Keys, RobotState, VelocityCommand, WrenchStamped
 from sim.bus.transport import ZenohOptions, free_port, is_loopback, listening_addresses, open_session
 from sim.ticklog import read_tick_log
 
@@ -104,6 +104,36 @@ def test_stale_commands_make_the_arm_hold_still_and_malformed_floods_do_not_stop
     # it stops: over the remaining ~1 s it stays within 5 mm (at the commanded 5 cm/s it would go 5 cm)
     assert np.abs(pos[last:] - pos[last]).max() < 5e-3
 
+
+
+def test_a_teleop_stream_that_stalls_mid_press_is_told_once_per_press(tmp_path):
+    """A loaded machine stalls a keyboard's stream several times while a key is held: each stall holds the
+    arm, but the terminal gets one line per press (the issue: one per stall filled the teleop screen);
+    a release (a stop command, then silence) holds without a line and lets the next press's stall be told."""
+    stalls = [(300, 400), (600, 700), (900, 1000), (1800, 1900), (2100, 2200)]    # states left unanswered
+
+    def keyboard(st):
+        if any(a <= st.seq < b for a, b in stalls) or 1400 <= st.seq < 1600 or st.seq >= 2500:
+            return None                                  # stalls; the release's silence; the end
+        if 1300 <= st.seq < 1400:
+            return [0.0, 0.0, 0.0]                       # the key released: a stop, then silence
+        return [0.0, 0.02 if st.seq < 1300 else -0.02, 0.0]
+
+    port = free_port()
+    p = _sim(["--duration", "3.0", "--deadline", "0.05"], port, tmp_path / "ticks.npz")
+    with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        cmd = Commander(s, keyboard, source=KEYBOARD_SOURCE)
+        try:
+            out, err = p.communicate(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        cmd.close()
+    assert p.returncode == 0, err
+    stats = json.loads(err.strip().splitlines()[-1])
+    assert stats["holds"] >= 7, stats                    # five stalls, the release, the end: each held the arm
+    told = [line for line in err.splitlines() if "holding still" in line]
+    assert len(told) == 2, "\n".join(told)              # one per press
 
 def _lockstep_run(tmp_path, name, pushes):
     port, log = free_port(), tmp_path / f"{name}.npz"
