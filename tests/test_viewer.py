@@ -222,7 +222,7 @@ def test_the_view_shows_the_pandas_own_meshes_and_its_urdf(tmp_path):
 
 
 LAYOUT = ROOT / "config" / "foxglove" / "panda-live.json"
-PANEL_TYPES = {"3D", "Teleop", "Plot", "Publish", "RosOut", "RawMessages"}     # Lichtblick's / Foxglove's ids
+PANEL_TYPES = {"3D", "Image", "Teleop", "Plot", "Publish", "RosOut", "RawMessages"}   # Lichtblick's / Foxglove's ids
 TELEOP_FIELDS = {f"{kind}-{axis}" for kind in ("linear", "angular") for axis in "xyz"}
 
 
@@ -235,7 +235,8 @@ def test_the_layout_file_opens_every_panel_on_what_the_view_serves(tmp_path):
     Lichtblick's importer checks it (configById, globalVariables, playbackConfig.speed, a panel tree whose every
     leaf is configured); 3D with the scene and /tf, frame labels off; Teleop on /cmd_vel moving along x and y;
     Plot of speed, distance and V(x) on fields Foxglove's own parser finds in the advertised schema; Publish
-    presets that the view's decoders accept; Log and Raw Messages on advertised topics."""
+    presets that the view's decoders accept; Log and Raw Messages on advertised topics; Image on the scene
+    camera's image and calibration, as a robot with ``--camera scene`` advertises them."""
     from sim.bus.messages import INPUT_MESSAGES, MessageError
     from sim.faces.foxglove import CMD_VEL_TOPIC, LAYOUT_FILE, greeting
 
@@ -249,11 +250,12 @@ def test_the_layout_file_opens_every_panel_on_what_the_view_serves(tmp_path):
     assert kinds == PANEL_TYPES, kinds
     cfg = layout["configById"]
 
-    sim, port = _sim(tmp_path)
+    sim, port = _sim(tmp_path, "--camera", "scene:160x120@5")
+    camera = {"/panda/camera/scene/image", "/panda/camera/scene/calibration"}
 
     async def advertised():
         c = await _connect(port)
-        await c.wait_for_channels({"/panda/metrics", "/panda/scene", "/tf", "/log", "/panda/state"})
+        await c.wait_for_channels({"/panda/metrics", "/panda/scene", "/tf", "/log", "/panda/state"} | camera, timeout=60)
         await c.close()
         return {ch["topic"]: ch for ch in c.channels.values()}
 
@@ -294,3 +296,7 @@ def test_the_layout_file_opens_every_panel_on_what_the_view_serves(tmp_path):
     except MessageError:
         pass
     assert cfg["RosOut!log"]["topicToRender"] == "/log" and cfg["RawMessages!state"]["topicPath"] in channels
+    image = cfg["Image!scene"]["imageMode"]
+    assert {image["imageTopic"], image["calibrationTopic"]} == camera
+    assert channels[image["imageTopic"]]["schemaName"] == "foxglove.CompressedImage"
+    assert channels[image["calibrationTopic"]]["schemaName"] == "foxglove.CameraCalibration"
