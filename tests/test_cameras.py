@@ -298,3 +298,27 @@ def test_starting_the_camera_process_keeps_the_callers_signals_blocked():
     t.start()
     t.join(120)
     assert {signal.SIGINT, signal.SIGTERM} <= seen["mask"], seen
+
+
+def test_the_painted_floor_is_the_image_the_floor_box_gave():
+    """The rig paints the floor instead of drawing it (TinyRenderer pays for every pixel a body covers,
+    hidden ones too): with the old 6 m floor box added back, the image is the same but for a few pixels
+    at the floor's far edge (half a pixel of rounding)."""
+    import pybullet as pb
+
+    from sim.world.camera import FLOOR_HALF, FLOOR_RGB, FLOOR_Z
+
+    rig = CameraRig([parse_camera_spec("scene:320x240@15"), parse_camera_spec("wrist:320x240@15")], [0.5, 0.1, 0.3])
+    with rig:
+        for q in ([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.3, 0.2, 0.0, -1.5, 0.0, 1.9, 0.8]):
+            painted = rig.render(q)
+            shape = pb.createVisualShape(pb.GEOM_BOX, halfExtents=(FLOOR_HALF, FLOOR_HALF, 0.01),
+                                         rgbaColor=[0.42, 0.44, 0.48, 1.0], physicsClientId=rig.client)
+            box = pb.createMultiBody(0.0, -1, shape, basePosition=(0.0, 0.0, FLOOR_Z - 0.01), physicsClientId=rig.client)
+            drawn = rig.render(q)
+            pb.removeBody(box, physicsClientId=rig.client)
+            for name in painted:
+                differ = (painted[name] != drawn[name]).any(axis=2)
+                assert differ.mean() < 0.005, (name, int(differ.sum()))
+            floor = (painted["scene"] == FLOOR_RGB).all(axis=2)
+            assert floor.mean() > 0.1, floor.mean()        # the scene camera sees the floor around the table

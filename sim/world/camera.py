@@ -41,6 +41,9 @@ MIN_WIDTH, MIN_HEIGHT = 64, 48    # SVT-AV1 (LeRobot's codec) crashed its proces
 MAX_CAMERA_RATE = 60.0            # Hz
 JPEG_QUALITY = 90
 CAMERA_FRAME_SUFFIX = "_camera"   # optical frame of camera NAME: NAME_camera
+FLOOR_Z = -0.75                   # m: the floor's top, under the table
+FLOOR_HALF = 3.0                  # m: the floor's half side, about the world origin
+FLOOR_RGB = (100, 105, 114)       # TinyRenderer's colour of a 0.42/0.44/0.48 box top, lit, no shadow
 
 
 class CameraSpecError(ValueError):
@@ -216,7 +219,13 @@ class CameraRig:
     """A visual copy of the world, posed from joint angles, that renders the given cameras.
 
     Owns a PyBullet DIRECT client (made in the constructor: use the rig from one thread). ``render(q)``
-    returns an (H, W, 3) uint8 image per camera, deterministic for the same ``q``."""
+    returns an (H, W, 3) uint8 image per camera, deterministic for the same ``q``.
+
+    The floor is painted, not drawn: TinyRenderer's time grows with the pixels each body covers, hidden
+    ones included, and a floor behind everything cost a fifth of each frame (5–6 ms). A flat floor without
+    shadows renders as one colour, so the pixels no body covers whose ray meets the floor's square
+    (z = ``FLOOR_Z``, ±``FLOOR_HALF``) get ``FLOOR_RGB`` — the image the floor box gave (a test
+    compares them)."""
 
     def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None):
         import pybullet as pb
@@ -234,8 +243,6 @@ class CameraRig:
         # visual bodies only (mass 0, no collision shape): nothing here simulates
         pb.createMultiBody(0.0, -1, box(TABLE_HALF_EXTENTS, [0.62, 0.5, 0.38, 1.0]), basePosition=TABLE_CENTER,
                            physicsClientId=c)
-        pb.createMultiBody(0.0, -1, box((3.0, 3.0, 0.01), [0.42, 0.44, 0.48, 1.0]), basePosition=(0.0, 0.0, -0.76),
-                           physicsClientId=c)
         if target is not None:
             sphere = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.15, 0.15, 1.0],
                                           physicsClientId=c)
@@ -252,6 +259,7 @@ class CameraRig:
             if parent != "world" and parent not in links:
                 raise CameraSpecError(f"camera {cam.name}: the Panda has no link {parent!r}")
             self._link_of[cam.name] = links.get(parent)
+        self._rays = {cam.name: pixel_rays(cam) for cam in self.cameras}
         self._proj = {cam.name: pb.computeProjectionMatrixFOV(cam.preset.fov_y_deg, cam.width / cam.height,
                                                               cam.preset.near, cam.preset.far)
                       for cam in self.cameras}
@@ -280,10 +288,17 @@ class CameraRig:
         pb = self._pb
         eye, rot = self.camera_pose(cam)
         view = pb.computeViewMatrix(eye.tolist(), (eye + rot[:, 2]).tolist(), (-rot[:, 1]).tolist())
-        w, h, rgba = pb.getCameraImage(cam.width, cam.height, view, self._proj[cam.name],
-                                       renderer=pb.ER_TINY_RENDERER, shadow=0,
-                                       flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)[:3]
-        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+        w, h, rgba, _, seg = pb.getCameraImage(cam.width, cam.height, view, self._proj[cam.name],
+                                               renderer=pb.ER_TINY_RENDERER, shadow=0, physicsClientId=self.client)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+        empty = np.flatnonzero(np.asarray(seg).reshape(-1) < 0)     # pixels no body covers
+        ray = self._rays[cam.name][empty] @ rot.T                    # their view rays, in the world
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (FLOOR_Z - eye[2]) / ray[:, 2]
+            x, y = eye[0] + t * ray[:, 0], eye[1] + t * ray[:, 1]
+            on_floor = (t > 0) & (np.abs(x) <= FLOOR_HALF) & (np.abs(y) <= FLOOR_HALF)
+        rgb.reshape(-1, 3)[empty[on_floor]] = FLOOR_RGB
+        return rgb
 
     def render(self, q: Sequence[float], names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Pose the arm at ``q`` (7 joint angles) and render the cameras ``names`` (default: all)."""
@@ -300,6 +315,13 @@ class CameraRig:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def pixel_rays(cam: CameraSpec) -> np.ndarray:
+    """(H·W, 3) direction of each pixel's ray in the optical frame (z forward), row-major like the image."""
+    fx, fy, cx, cy = cam.intrinsics()
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    return np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1).astype(np.float32)
 
 
 def project(cam: CameraSpec, eye: np.ndarray, rot: np.ndarray, point: Sequence[float]) -> tuple[float, float] | None:
