@@ -92,3 +92,4 @@ def test_an_s_shaped_loop_is_refused_by_the_fit_with_a_clear_error():
     with pytest.raises(DemoError, match="could not be made star-shaped") as e:
         fit(make_cycle_demos("s_band", seed=0), kind="periodic", progress=False, evaluate=False)
     assert "\n" not in str(e.value) and "synthetic:s_band" in str(e.value)
+    assert "two bays on one side" in str(e.value)        # what is beyond the fit, not only "crosses itself"
