@@ -105,7 +105,6 @@ def test_stale_commands_make_the_arm_hold_still_and_malformed_floods_do_not_stop
     assert np.abs(pos[last:] - pos[last]).max() < 5e-3
 
 
-
 def test_a_teleop_stream_that_stalls_mid_press_is_told_once_per_press(tmp_path):
     """A loaded machine stalls a keyboard's stream several times while a key is held: each stall holds the
     arm, but the terminal gets one line per press (the issue: one per stall filled the teleop screen);
@@ -124,7 +123,7 @@ def test_a_teleop_stream_that_stalls_mid_press_is_told_once_per_press(tmp_path):
     with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
         cmd = Commander(s, keyboard, source=KEYBOARD_SOURCE)
         try:
-            out, err = p.communicate(timeout=60)
+            _, err = p.communicate(timeout=60)
         finally:
             if p.poll() is None:
                 p.kill()
@@ -134,6 +133,7 @@ def test_a_teleop_stream_that_stalls_mid_press_is_told_once_per_press(tmp_path):
     assert stats["holds"] >= 7, stats                    # five stalls, the release, the end: each held the arm
     told = [line for line in err.splitlines() if "holding still" in line]
     assert len(told) == 2, "\n".join(told)              # one per press
+
 
 def _lockstep_run(tmp_path, name, pushes):
     port, log = free_port(), tmp_path / f"{name}.npz"
