@@ -535,10 +535,10 @@ def fit_periodic(z: list[np.ndarray], t: list[np.ndarray], settings=None, progre
     # 2. Φ and the star centre
     phi_map, p, quality = unbend(loop)
     if quality <= 0:
+        maps = f"{len(phi_map)} map{'' if len(phi_map) == 1 else 's'}"
         raise DemoError(f"periodic fit: the demonstrated loop could not be made star-shaped (quality "
-                        f"{quality:.3f} after {len(phi_map)} map{'' if len(phi_map) == 1 else 's'}): the maps unbend one bay per side, and a loop "
-                        "with two bays on one side (an S, a dumbbell), one that crosses itself or a spiral is "
-                        "beyond them")
+                        f"{quality:.3f} after {maps}): the maps unbend one bay per side, and a loop with two "
+                        "bays on one side (an S, a dumbbell), one that crosses itself or a spiral is beyond them")
     cfg = PeriodicConfig.from_dict({**asdict(cfg), "star_centre": tuple(p), "direction": direction,
                                     "maps": len(phi_map)})
     # 3. the cycle's shape

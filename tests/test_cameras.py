@@ -303,7 +303,7 @@ def test_starting_the_camera_process_keeps_the_callers_signals_blocked():
 def test_the_painted_floor_is_the_image_the_floor_box_gave():
     """The rig paints the floor instead of drawing it (TinyRenderer pays for every pixel a body covers,
     hidden ones too): with the old 6 m floor box added back, the image is the same but for a few pixels
-    at the floor's far edge (half a pixel of rounding)."""
+    along the floor's far edge, where the box drew its side faces too."""
     import pybullet as pb
 
     from sim.world.camera import FLOOR_HALF, FLOOR_RGB, FLOOR_Z
