@@ -499,7 +499,9 @@ class RobotNode:
                 # a stream stalling mid-press (a loaded machine) is news once per press, not at every stall:
                 # told again only after the stream came to a stop (a release holds at debug level)
                 if level == logging.INFO:
-                    level, self._stall_told = (logging.DEBUG if self._stall_told else level), True
+                    if self._stall_told:
+                        level = logging.DEBUG
+                    self._stall_told = True
                 elif level == logging.DEBUG:
                     self._stall_told = False
                 log.log(level, "command older than %.0f ms: %s", 1e3 * s.deadline,
