@@ -206,9 +206,13 @@ class _RowQueue:
         seq, row = self.rows.popleft()
         self.writer.append(row + (self.book.latency_of(seq),))
 
-    def close(self, stats: dict) -> None:
+    def drain(self) -> None:
+        """Write every waiting row with the latency its answer has now (before the book forgets the ticks)."""
         while self.rows:
             self._write_one()
+
+    def close(self, stats: dict) -> None:
+        self.drain()
         self.writer.close(stats)
 
 
@@ -472,6 +476,8 @@ class RobotNode:
                     d.undeclare()
                 except Exception:
                     pass
+            if rows is not None:
+                rows.drain()                 # the last ANSWER_HORIZON rows, their answers still in the book
             book.finalise_all()
             self.stats["lost"] = book.lost
             self.stats["latency_ms"] = book.latency_ms()

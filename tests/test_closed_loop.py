@@ -67,7 +67,10 @@ def _closed_loop(tmp_path, model, pushes, duration, start, robot, ros2=False):
             raise
     assert policy.returncode == 0, perr
     assert stats["timeouts"] == 0 and stats["lost"] == 0, stats    # lockstep: every state answered
-    return stats, read_tick_log(log)
+    d = read_tick_log(log)
+    unanswered = np.flatnonzero(~np.isfinite(d["latency"]))        # ... and the tick log says so, to its last row
+    assert unanswered.size == 0, f"{unanswered.size} of {d['latency'].size} rows unanswered, from row {unanswered[:1]}"
+    return stats, d
 
 
 def _pushes(t0s, duration, peak, directions):
