@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import time
+from operator import mul
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -140,12 +141,26 @@ class DiscreteField:
         self._isig = 1.0 / (2.0 * A["S"] ** 2)              # per unit
         self._phi0 = np.exp(-self._cc * self._isig)
         self._aOm = self._a[:, None] * self._Om           # (Dg, d): ∇_u a = (a ⊙ χ')ᵀ Ω
-        # one point (the serving path): a single product gives C z and Ω z; scalars in plain floats
-        self._D = len(self._C)
-        self._cc1 = self._cc * self._isig
-        self._C2 = (2.0 * self._isig)[:, None] * self._C          # rows 2 c_j / 2σ_j²
-        self._M1 = np.vstack([self._C2, self._Om])
-        self._C2 = self._C2.T.copy()
+        self._cc1 = self._cc * self._isig                  # the batch path: e = z C2 − cc1 − |z|² isig
+        self._C2 = ((2.0 * self._isig)[:, None] * self._C).T.copy()
+        # one point (the serving path): three products give every unit layer, the d-vectors are plain floats
+        #   [e; arg; arg − π/2] = P · [z, r², 1, u]     e_j = −|z − c_j|²/2σ_j², arg = Ω u + b, cos(arg − π/2) = sin(arg)
+        #   [Wᵀ(φ − φ(0)); Σφ]  = [W 1]ᵀ φ − [Wᵀφ(0); 0]
+        #   [aᵀ cos(arg); −∇_u a] = Q · cos([arg; arg − π/2])
+        D, F = len(self._C), len(self._b)
+        self._D = D
+        P = np.zeros((D + 2 * F, 2 * d + 2))
+        P[:D, :d] = self._C2.T                                  # 2 z·c_j / 2σ_j²
+        P[:D, d] = -self._isig                                  # − |z|² / 2σ_j²
+        P[:D, d + 1] = -self._cc1                               # − |c_j|² / 2σ_j²
+        P[D:, d + 1] = np.concatenate([self._b, self._b - 0.5 * np.pi])
+        P[D:, d + 2:] = np.vstack([self._Om, self._Om])
+        self._P = P
+        self._Wsum = np.hstack([self._W, np.ones((D, 1))])
+        self._ft0 = (self._phi0 @ self._W).tolist()
+        Q = np.zeros((1 + d, 2 * F))
+        Q[0, :F], Q[1:, F:] = self._a, self._aOm.T
+        self._Q = Q.T.copy()
 
     @classmethod
     def from_arrays(cls, config: dict, arrays: dict[str, np.ndarray]) -> "DiscreteField":
@@ -199,39 +214,32 @@ class DiscreteField:
         return zdot, phi - self._phi0, M
 
     def velocity_one(self, z: np.ndarray) -> np.ndarray:
-        """``_velocity`` for one point (d,): numpy for the unit layers, plain floats for the d-vectors
-        (a numpy call on a 2-vector costs more than the arithmetic) — ≤ 20 µs a call."""
+        """``_velocity`` for one point (d,): the unit layers in three numpy products (see ``__init__``), the
+        d-vectors in plain floats (a numpy call on a 3-vector costs more than its arithmetic) — ≤ 20 µs a call."""
         c, D = self.cfg, self._D
         zl = z.tolist()
-        rr = sum(x * x for x in zl)
-        if rr == 0.0:
+        r = math.hypot(*zl)
+        if r == 0.0:
             return np.zeros(self.dim)
-        r = math.sqrt(rr)
-        m = self._M1 @ z
-        e = m[:D]
-        e -= self._cc1
-        e -= rr * self._isig                                 # −|z − c_j|²/2σ_j² (≤ 0 up to round-off)
-        phi = np.exp(e)
-        arg = m[D:]
-        arg /= r
-        arg += self._b
-        pre = float(np.cos(arg) @ self._a)
-        gu = (np.sin(arg) @ self._aOm).tolist()              # = −∇_u a
-        ft = ((phi - self._phi0) @ self._W).tolist()
-        gu_u = sum(g * x for g, x in zip(gu, zl)) / rr       # (gu·u)/r
+        rr = r * r
+        m = self._P @ np.array([*zl, rr, 1.0, *(x / r for x in zl)])
+        phi = np.exp(m[:D])                                  # e ≤ 0 up to round-off
+        *ft, sum_phi = (phi @ self._Wsum).tolist()
+        pre, *gu = (np.cos(m[D:]) @ self._Q).tolist()        # aᵀ cos(arg), −∇_u a
+        gu_u = sum(map(mul, gu, zl)) / rr                    # (gu·u)/r
         G = pre + math.log1p(math.exp(-pre)) if pre > 0 else math.log1p(math.exp(pre))
         k = G + c.delta
         sg = r / (1.0 + math.exp(-pre)) if pre > -700 else 0.0
-        lin = c.k / math.sqrt(1.0 + rr / c.R ** 2)
+        sat = 1.0 / math.sqrt(1.0 + rr / c.R ** 2)
+        lin = c.k * sat
         grad = [2.0 * k * x - sg * (g - gu_u * x) for x, g in zip(zl, gu)]
-        ft = [f - lin * x for f, x in zip(ft, zl)]
-        gg = sum(g * g for g in grad) + _TINY
-        s = sum(g * f for g, f in zip(grad, ft))
-        tau = c.tau * math.sqrt(gg * sum(f * f for f in ft)) + _TINY
+        ft = [f - f0 - lin * x for f, f0, x in zip(ft, self._ft0, zl)]
+        gg = sum(map(mul, grad, grad)) + _TINY
+        s = sum(map(mul, grad, ft))
+        tau = c.tau * math.sqrt(gg) * math.hypot(*ft) + _TINY
         x = s / tau
         n = (1.0 + c.gamma) * tau * (x + math.log1p(math.exp(-x)) if x > 0 else math.log1p(math.exp(x)))
-        beta = 2.0 * c.kappa * k * rr * (1.0 / (1.0 + rr / c.rho ** 2)
-                                         + c.eta / math.sqrt(1.0 + rr / c.R ** 2) / (1.0 + float(phi.sum()) / c.n0))
+        beta = 2.0 * c.kappa * k * rr * (1.0 / (1.0 + rr / c.rho ** 2) + c.eta * sat / (1.0 + sum_phi / c.n0))
         scale = (n + beta) / gg
         return np.array([f - scale * g for f, g in zip(ft, grad)])
 

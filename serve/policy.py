@@ -53,6 +53,7 @@ from sim.bus.messages import (
     Keys,
     MessageError,
     RobotState,
+    StatePose,
     VelocityCommand,
 )
 from sim.bus.transport import json_encoding, query_json
@@ -122,7 +123,7 @@ class JsonFace:
     JSON out on ``<robot>/cmd/ee_velocity``.
 
     A face ``open``s its subscriber (feeding ``deliver``, the node's size-capped inbox) and publisher,
-    turns a queued sample into a :class:`RobotState` (``state``: raises only ``MessageError``), ``encode``s a
+    turns a queued sample into the :class:`StatePose` it answers (``state``: raises only ``MessageError``), ``encode``s a
     command into its payload and ``put``s it (two steps, so the hot path's stages are measured apart; ``send``
     does both) and ``describe``s itself for ``info``."""
 
@@ -133,13 +134,13 @@ class JsonFace:
                                               express=True, congestion_control=zenoh.CongestionControl.DROP)
         return [self._pub, session.declare_subscriber(keys.state, deliver)]
 
-    def state(self, sample: zenoh.Sample, max_payload: int) -> RobotState:
+    def state(self, sample: zenoh.Sample, max_payload: int) -> StatePose:
         encoding = sample.encoding
         if encoding != self._encoding:         # ours (the common case) is one comparison, in zenoh
             schema = _schema_of(sample)
             if schema is not None and schema != RobotState.SCHEMA_NAME:
                 raise ForeignMessage(f"{sample.key_expr}: a message of schema {schema[:60]!r}")
-        return RobotState.decode(sample.payload.to_bytes(), self.keys.state, max_payload)
+        return StatePose.decode(sample.payload.to_bytes(), self.keys.state, max_payload)
 
     def encode(self, cmd: VelocityCommand) -> bytes:
         return cmd.encode()
@@ -255,6 +256,7 @@ class PolicyNode:
 
     # ------------------------------------------------------------------ hot path
     def _control_loop(self) -> None:
+        np.seterr(all="ignore")    # this thread's numpy (errstate is per thread): a model's overflow is checked, not printed
         period = 1.0 / self.settings.watchdog_rate
         last_state = None                      # armed by the first valid state: nothing to stop before
         stale = False
@@ -298,20 +300,19 @@ class PolicyNode:
                     log.info("states back on %s", self._states_name)
             cpu.done()
 
-    def _valid(self, t_recv: float, sample: zenoh.Sample) -> tuple[float, RobotState] | None:
+    def _valid(self, t_recv: float, sample: zenoh.Sample) -> tuple[float, StatePose] | None:
         state = self._valid_state(sample)
         return None if state is None else (t_recv, state)
 
-    def _answer(self, t_recv: float, state: RobotState) -> None:
+    def _answer(self, t_recv: float, state: StatePose) -> None:
         """Model, limits, encode, put: the stages of :data:`POLICY_STAGES` (decode is the caller's)."""
         cpu = self._cpu
         model = self._model   # one read: a swap in between changes the next tick, not this one
-        with np.errstate(all="ignore"):
-            v_des = model.velocity(np.array(state.ee_position))
+        v_des = model.velocity(np.array(state.position))
         if getattr(v_des, "shape", None) != (3,) or not math.isfinite(float(v_des.sum())):
             v_des = np.asarray(v_des, dtype=np.float64).reshape(-1)
             if v_des.shape != (3,) or not np.all(np.isfinite(v_des)):
-                self.drops.drop("nonfinite", f"model gave a non-finite velocity at {state.ee_position}: "
+                self.drops.drop("nonfinite", f"model gave a non-finite velocity at {state.position}: "
                                              "commanding zero")
                 v_des = _ZERO3
         v = self._limiter.bound(v_des, state.t)
@@ -330,7 +331,7 @@ class PolicyNode:
             st.latencies_us.append((done - t_recv) * 1e6)
             st.state_times.append(time.monotonic())
 
-    def _valid_state(self, sample: zenoh.Sample) -> RobotState | None:
+    def _valid_state(self, sample: zenoh.Sample) -> StatePose | None:
         try:
             state = self.face.state(sample, self.settings.max_payload)
         except MessageError as e:

@@ -2,7 +2,7 @@
 
 An adapter for :class:`serve.policy.PolicyNode`, not a second policy: it subscribes to the robot's
 end-effector pose (``geometry_msgs/msg/PoseStamped``, default ``/<robot>/ee_pose``), hands each
-sample to the node's size-capped inbox, turns it into the :class:`~sim.bus.messages.RobotState` the hot
+sample to the node's size-capped inbox, turns it into the :class:`~sim.bus.messages.StatePose` the hot
 path evaluates, and publishes the node's bounded commands as ``geometry_msgs/msg/TwistStamped``
 (default ``/<robot>/cmd/ee_velocity``). Limits, watchdog (zero twists when poses stop), model swaps
 and ``<robot>/policy/info`` (zenoh queryable, ``serve info``) are the node's own.
@@ -22,7 +22,7 @@ from typing import Any, Callable
 import zenoh
 
 from sim.bus import ros2
-from sim.bus.messages import WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
+from sim.bus.messages import WORLD_FRAME, ForeignMessage, Keys, MessageError, StatePose, VelocityCommand
 from sim.bus.rmw_zenoh import RosNode, attachment_of, check_node_name, check_topic, decode_attachment
 
 STAMPS_KEPT = 256       # poses whose exact stamps a command (or the watchdog's zero) may echo
@@ -70,7 +70,7 @@ class PolicyRosFace:
     def undeclare(self) -> None:
         self.node.close()
 
-    def state(self, sample: zenoh.Sample, max_payload: int) -> RobotState:
+    def state(self, sample: zenoh.Sample, max_payload: int) -> StatePose:
         """One untrusted pose -> the state the policy answers; raises only ``MessageError``. The CDR is read
         in its fixed layout (:func:`sim.bus.ros2.read_stamped`), no message object made."""
         s = self.settings
@@ -85,9 +85,7 @@ class PolicyRosFace:
         self._order.append(att.sequence)
         if len(self._order) > STAMPS_KEPT:
             self._stamps.pop(self._order.popleft(), None)
-        return RobotState(t=stamp[0] + stamp[1] * 1e-9, seq=att.sequence, joint_names=[], q=[], dq=[], tau=[],
-                          ee_position=list(v[:3]), ee_orientation=list(v[3:]), ee_linear_velocity=[0.0, 0.0, 0.0],
-                          ee_angular_velocity=[0.0, 0.0, 0.0], frame_id=WORLD_FRAME)
+        return StatePose(stamp[0] + stamp[1] * 1e-9, att.sequence, (v[0], v[1], v[2]), WORLD_FRAME)
 
     def encode(self, cmd: VelocityCommand) -> bytes:
         """The TwistStamped answering ``cmd``'s pose: its exact stamp when it is one we took, else ``cmd.t``."""

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from bench.hostile import BIG_INT, HOSTILE_LEAVES, payloads
-from sim.bus.messages import (MAX_CONTAINERS, EpisodeEvent, MessageError, RobotState, TwistInFrame, VelocityCommand,
-                              WrenchStamped, parse_json)
+from sim.bus.messages import (MAX_CONTAINERS, EpisodeEvent, MessageError, RobotState, StatePose, TwistInFrame,
+                              VelocityCommand, WrenchStamped, parse_json)
 
 Z9 = [0.1] * 9
 TEMPLATES = {
@@ -35,6 +35,31 @@ def test_every_hostile_payload_is_a_message_error_naming_the_key(cls):
             assert str(e).startswith("robot/key: "), (name, str(e)[:200])
             assert "\n" not in str(e) and len(str(e)) < 400, name
     assert refused > 30 and decoded < refused
+
+
+def test_the_policy_s_view_of_a_state_reads_its_fields_as_the_full_decoder_does():
+    """StatePose.decode (the policy's hot path) takes every state RobotState.decode takes, with the same values;
+    what only it takes is a state broken in a field a policy does not read (joints, orientation, twist)."""
+    template = TEMPLATES[RobotState].to_json()
+    read = ("timestamp", "seq", "frame_id", "ee_pose.position")
+    only_pose = 0
+    for name, payload in payloads(template):
+        try:
+            full = RobotState.decode(payload, "robot/state")
+        except MessageError:
+            full = None
+        try:
+            pose = StatePose.decode(payload, "robot/state")
+        except MessageError as e:
+            assert full is None, (name, str(e))
+            assert str(e).startswith("robot/state: ") and "\n" not in str(e), (name, str(e)[:200])
+            continue
+        if full is not None:
+            assert pose == StatePose(full.t, full.seq, tuple(full.ee_position), full.frame_id), name
+        else:
+            only_pose += 1
+            assert not name.split(" ")[0].startswith(read), name
+    assert only_pose > 10                      # the skipped fields are really skipped, not decoded for nothing
 
 
 @pytest.mark.parametrize("cls", [RobotState, VelocityCommand, WrenchStamped])

@@ -430,7 +430,19 @@ class _WrenchOut(msgspec.Struct, gc=False):
     torque: _Vec3
 
 
+class _Position(msgspec.Struct, gc=False):
+    position: _Vec3
+
+
+class _StatePoseWire(msgspec.Struct, gc=False):     # the fields of _StateWire a policy reads
+    timestamp: _Time
+    seq: _Seq
+    frame_id: str
+    ee_pose: _Position
+
+
 _STATE_DECODER = msgspec.json.Decoder(_StateWire)
+_STATE_POSE_DECODER = msgspec.json.Decoder(_StatePoseWire)
 _COMMAND_DECODER = msgspec.json.Decoder(_CommandWire)
 _WRENCH_DECODER = msgspec.json.Decoder(_WrenchWire)
 
@@ -584,6 +596,26 @@ class RobotState(Message):
                     self.SCHEMA_NAME)
         return _ENCODER.encode(_StateWire(_time(self.t), int(self.seq), self.frame_id,
                                           _Joints(list(self.joint_names), q, dq, tau), _Pose(p, o), _Twist(lv, av)))
+
+
+class StatePose(msgspec.Struct, frozen=True, gc=False):
+    """What a policy reads of an ``lfd.RobotState``: when (``t`` in s, ``seq``), where the end effector is
+    (``position``, m, in ``frame_id``). :meth:`decode` checks these fields as :meth:`RobotState.decode`
+    does (types, ranges, finite numbers, size and nesting caps) and the rest of the payload only as JSON:
+    a policy answers a state by its position and does not use the joints, so it does not pay for them."""
+
+    t: float
+    seq: int
+    position: tuple[float, float, float]
+    frame_id: str = WORLD_FRAME
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview | str, key: str = "",
+               max_bytes: int = MAX_PAYLOAD_BYTES) -> "StatePose":
+        """Parse an untrusted ``lfd.RobotState`` payload; raises nothing but :class:`MessageError` (naming ``key``)."""
+        w = _decode_wire(_STATE_POSE_DECODER, payload, key or RobotState.SCHEMA_NAME, max_bytes)
+        p = w.ee_pose.position
+        return cls(w.timestamp.sec + w.timestamp.nsec * 1e-9, w.seq, (p.x, p.y, p.z), w.frame_id)
 
 
 KEYBOARD_SOURCE = "keyboard"                  # command sources of the teleoperation faces (a person)
