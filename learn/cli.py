@@ -150,14 +150,19 @@ def cmd_fit(a: argparse.Namespace) -> int:
 
 
 def cmd_check(a: argparse.Namespace) -> int:
-    from learn.check import check
-    from learn.store import load_model
+    from learn import verdicts
+    from learn.check import FAST, check
+    from learn.modelfile import read_bounded
+    from learn.store import load_model_bytes
 
-    motion = load_model(a.model)
+    raw = read_bounded(a.model)
+    motion = load_model_bytes(raw, str(a.model))
     if a.samples < 1000:
         raise UsageError("--samples must be >= 1000")
     report = check(motion, samples=a.samples, fast=a.fast)
     print(report.table())
+    if report.ok and (a.fast or a.samples >= FAST.samples):   # then the fast check would pass: it is a subset
+        verdicts.remember(raw, "fast" if a.fast else "full", report.samples)
     return EXIT_OK if report.ok else EXIT_FAIL
 
 

@@ -10,7 +10,9 @@ served only if every step passes, in this order, off the control thread:
    unread);
 3. it parses as a model (:func:`learn.store.load_model_bytes`: no code runs from it), takes 3-D
    world positions and gives a finite velocity near its target;
-4. it passes ``learn check``'s fast form (:func:`learn.check.check` with ``fast=True``);
+4. it passes ``learn check``'s fast form (:func:`learn.check.check` with ``fast=True``) — unless a pass
+   of the full or the fast check is remembered for these exact bytes (:mod:`learn.verdicts`: a restarted
+   policy or a swap back to a model already served starts at once);
 
 and all of it within ``time_limit`` seconds. One request is worked on at a time in a job thread, the
 others wait in order (at most ``PENDING`` of them: past that the oldest waiting one is refused). A job
@@ -76,7 +78,8 @@ def load_servable(path: str | Path, settings: SwapSettings = SwapSettings()) -> 
         if os.path.commonpath([root, real]) != root:
             raise SwapRefused(f"{path}: outside the model directory {settings.model_dir}")
     try:
-        model = load_model_bytes(read_bounded(path, settings.max_bytes), str(path))
+        raw = read_bounded(path, settings.max_bytes)
+        model = load_model_bytes(raw, str(path))
     except ModelFileError as e:
         raise SwapRefused(str(e)) from None
     if model.dim != 3:
@@ -88,13 +91,25 @@ def load_servable(path: str | Path, settings: SwapSettings = SwapSettings()) -> 
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise SwapRefused(f"{path}: model gives a non-finite or misshaped velocity near its target")
     if settings.check:
-        from learn.check import check
-
-        report = check(model, fast=True)
-        if not report.ok:
-            failed = ", ".join(r.name.strip() for r in report.rows if not r.ok)
-            raise SwapRefused(f"{path}: fails learn check ({failed}); run `learn check {path}` for the table")
+        _checked(model, raw, path)
     return model
+
+
+def _checked(model: Any, raw: bytes, path: Path) -> None:
+    """Step 4: the remembered pass of these bytes, else the fast check (its pass remembered)."""
+    from learn import verdicts
+    from learn.check import check
+
+    known = verdicts.recall(raw)
+    if known is not None:
+        log.info("%s: learn check (%s, %d samples) passed these bytes before (sha256 %s…): not checked again",
+                 path, known.form, known.samples, known.model_sha256[:12])
+        return
+    report = check(model, fast=True)
+    if not report.ok:
+        failed = ", ".join(r.name.strip() for r in report.rows if not r.ok)
+        raise SwapRefused(f"{path}: fails learn check ({failed}); run `learn check {path}` for the table")
+    verdicts.remember(raw, "fast", report.samples)
 
 
 class ModelLoader:

@@ -1,9 +1,13 @@
 """Shared test set-up: one thread per numeric library (2-core machine), headless plotting."""
 
 import os
+import tempfile
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# passed checks are remembered by model bytes (learn.verdicts): each test session starts with none, so a
+# test that serves a model runs the policy's check whatever an earlier session remembered
+os.environ["LFD_PANDA_VERDICTS"] = tempfile.mkdtemp(prefix="lfd-verdicts-")
 
 import torch  # noqa: E402
 
