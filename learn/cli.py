@@ -122,6 +122,11 @@ def cmd_fit(a: argparse.Namespace) -> int:
         print(f"note: {demos.meta['skipped']}", file=sys.stderr)
     if a.subsample is not None:
         demos = subsample(demos, a.subsample)
+    if a.iterations is not None and a.iterations < 1:
+        raise UsageError("--iterations must be >= 1")
+    from contextlib import nullcontext
+
+    from learn.figure_process import FigureProcess
     from learn.fit import evaluate_fit, fit, jsonable
     from learn.metrics import reproductions
     from learn.rollout import task_velocity
@@ -129,21 +134,20 @@ def cmd_fit(a: argparse.Namespace) -> int:
     from learn.train import preset
 
     _threads()
-    settings = preset(a.preset)
-    if a.iterations is not None:
-        if a.iterations < 1:
-            raise UsageError("--iterations must be >= 1")
-        settings = preset(a.preset, iterations=a.iterations)
-    motion = fit(demos, kind=a.kind, settings=settings, seed=a.seed, progress=not a.quiet, evaluate=False)
-    repro = None
-    if motion.kind == "discrete":     # computed once: for the fit metrics and for the figure
-        repro = reproductions(task_velocity(motion), demos.x, demos.t)
-    motion.metadata["metrics"] = jsonable(evaluate_fit(motion, demos, repro))
-    save_model(out, motion)
+    settings = preset(a.preset) if a.iterations is None else preset(a.preset, iterations=a.iterations)
     png = out.with_name(out.name + ".png")
-    if not a.no_plot:
-        from learn.plots import plot_motion     # matplotlib only for the figure
-        plot_motion(motion, png, demos=demos, reproductions=repro)
+    # the figure's process imports matplotlib during the fit and draws during the metrics: a second core's work
+    with nullcontext() if a.no_plot else FigureProcess() as figure:
+        motion = fit(demos, kind=a.kind, settings=settings, seed=a.seed, progress=not a.quiet, evaluate=False)
+        repro = None
+        if motion.kind == "discrete":     # computed once: for the fit metrics and for the figure
+            repro = reproductions(task_velocity(motion), demos.x, demos.t)
+        if figure is not None:
+            figure.draw(motion, png, demos=demos, reproductions=repro)
+        motion.metadata["metrics"] = jsonable(evaluate_fit(motion, demos, repro))
+        save_model(out, motion)
+        if figure is not None:
+            figure.result()
     print(fit_table(motion, str(out)))
     print(f"wrote {out}" + ("" if a.no_plot else f" and {png}"))
     return EXIT_OK

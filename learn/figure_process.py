@@ -1,0 +1,101 @@
+"""``learn fit``'s figure drawn in a process of its own, overlapping the fit on a second core.
+
+The process starts before the fit. It imports matplotlib while the fit runs, and draws
+(:func:`learn.plots.plot_motion`) while this process computes the fit's metrics and writes the model file. Only
+what is sent crosses over: the motion, the demos and the reproductions, pickled. They are numpy arrays and
+dataclasses this process made itself; model files read from outside never go through pickle. If the process
+cannot start, cannot be sent the job, or fails, the figure is drawn here instead, so the result is the same
+figure, or the same error, as drawing it in place.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+from typing import Any, Sequence
+
+from learn.demos import Demos
+from learn.motion import LearnedMotion
+
+WAIT_S = 300.0      # a figure takes about a second; past this the process is taken for stuck
+
+
+class FigureProcess:
+    """``draw`` hands the job over (never blocks on the drawing); ``result`` waits for the PNG's path.
+    Use as a context manager: the process is always stopped."""
+
+    def __init__(self) -> None:
+        self._job: tuple | None = None
+        try:
+            ctx = mp.get_context("spawn")      # never fork a process that may hold library threads
+            self._conn, child = ctx.Pipe()
+            self._proc: Any = ctx.Process(target=_serve, args=(child,), name="learn-figure", daemon=True)
+            self._proc.start()
+            child.close()
+        except OSError:
+            self._proc = None
+
+    def draw(self, motion: LearnedMotion, path: str | Path, demos: Demos | None = None,
+             reproductions: Sequence[Any] | None = None) -> None:
+        self._job = (motion, Path(path), demos, reproductions)
+        if self._proc is None:
+            return
+        try:
+            self._conn.send(self._job)
+        except Exception:                      # a pipe gone, or something that does not pickle
+            self._stop()
+
+    def result(self) -> Path:
+        """The figure's path, once it is written (drawn here if the process did not draw it)."""
+        if self._job is None:
+            raise RuntimeError("FigureProcess.result before draw")
+        if self._proc is not None:
+            try:
+                if self._conn.poll(WAIT_S):
+                    ok, value = self._conn.recv()
+                    if ok:
+                        return value
+            except (EOFError, OSError):        # the process died
+                pass
+            self._stop()
+        from learn.plots import plot_motion
+
+        motion, path, demos, repro = self._job
+        return plot_motion(motion, path, demos=demos, reproductions=repro)
+
+    def _stop(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._conn.send(None)
+        except Exception:
+            pass
+        self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(2.0)
+        self._conn.close()
+        self._proc = None
+
+    def __enter__(self) -> "FigureProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop()
+
+
+def _serve(conn: Any) -> None:
+    """The process: import matplotlib now (while the fit runs), then draw the one job it is sent."""
+    from learn.plots import plot_motion
+
+    try:
+        job = conn.recv()
+    except EOFError:
+        return
+    if job is None:
+        return
+    motion, path, demos, repro = job
+    try:
+        conn.send((True, plot_motion(motion, path, demos=demos, reproductions=repro)))
+    except Exception as e:                     # drawn again in the parent, where the error shows as before
+        conn.send((False, f"{type(e).__name__}: {e}"))
