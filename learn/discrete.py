@@ -48,8 +48,8 @@ from __future__ import annotations
 
 import math
 import time
-from operator import mul
 from dataclasses import asdict, dataclass
+from operator import mul
 
 import numpy as np
 
