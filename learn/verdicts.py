@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from learn.modelfile import ModelFileError, read_bounded
+
 log = logging.getLogger("learn.verdicts")
 FORMS = ("full", "fast")
 MAX_ENTRY_BYTES = 4096
@@ -66,11 +68,10 @@ def _entry(model_bytes: bytes, root: Path | None) -> tuple[Path, str]:
 def recall(model_bytes: bytes, root: Path | None = None) -> Verdict | None:
     """The remembered pass for these model bytes and this ``learn``, or None."""
     path, sha = _entry(model_bytes, root)
-    try:
-        with open(path, "rb") as f:
-            d = json.loads(f.read(MAX_ENTRY_BYTES + 1))
+    try:       # a regular file only, opened without blocking: a FIFO here must not hang serve start
+        d = json.loads(read_bounded(path, MAX_ENTRY_BYTES))
         v = Verdict(form=d["form"], samples=int(d["samples"]), model_sha256=d["model_sha256"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ModelFileError, ValueError, KeyError, TypeError):
         return None
     return v if v.model_sha256 == sha and v.form in FORMS else None
 

@@ -67,6 +67,9 @@ def test_a_broken_or_foreign_entry_is_no_verdict(tmp_path, reach_model):
         entry.write_text(text)
         assert verdicts.recall(raw, root=tmp_path) is None, text[:60]
     entry.unlink()
+    os.mkfifo(entry)                                       # a FIFO: refused unread, never waited on
+    assert verdicts.recall(raw, root=tmp_path) is None
+    entry.unlink()
     entry.mkdir()                                          # a directory where the entry should be
     assert verdicts.recall(raw, root=tmp_path) is None
     verdicts.remember(raw, "fast", 1, root=tmp_path)        # cannot write it: nothing remembered, no error
