@@ -205,7 +205,7 @@ def markdown(r: dict) -> str:
     for n, c in r["per_camera"].items():
         lines.append(f"| `{n}` | {c['asked_hz']:g} Hz | {c['rate_hz']:.1f} Hz | {c['jpeg_bytes_per_s'] / 1e3:.1f} kB/s | "
                      f"{c['render_ms_p50']:.1f} | {c['skipped']:.0f} |")
-    lines += ["", "The camera process renders both cameras in turn (PyBullet's TinyRenderer, one core, niced): "
+    lines += ["", "The camera process renders both cameras in turn (PyBullet's TinyRenderer, one core, in the idle scheduling class; the table and floor painted): "
                   "what it cannot keep up with is skipped, never queued; the tick thread only hands joint angles "
                   "over (one tuple assignment per tick)."]
     return "\n".join(lines) + "\n"

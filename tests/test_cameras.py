@@ -300,25 +300,64 @@ def test_starting_the_camera_process_keeps_the_callers_signals_blocked():
     assert {signal.SIGINT, signal.SIGTERM} <= seen["mask"], seen
 
 
-def test_the_painted_floor_is_the_image_the_floor_box_gave():
-    """The rig paints the floor instead of drawing it (TinyRenderer pays for every pixel a body covers,
-    hidden ones too): with the old 6 m floor box added back, the image is the same but for a few pixels
-    along the floor's far edge, where the box drew its side faces too."""
+def test_the_painted_table_and_floor_are_the_image_the_boxes_gave():
+    """The rig paints the table and the floor instead of drawing them (TinyRenderer pays for every pixel
+    a triangle covers, hidden ones too): with the two boxes drawn back, the image is the same but for
+    pixels along the edges between painted faces, where the rasteriser's pixel centres and the rays differ
+    by a fraction of a pixel. Poses include the wrist camera looking at the table's side and the floor."""
     import pybullet as pb
 
-    from sim.world.camera import FLOOR_HALF, FLOOR_RGB, FLOOR_Z
+    from sim.world.camera import nearest_faces, world_rays
+
+    def face_edges(rig: CameraRig, cam) -> np.ndarray:
+        eye, rot = rig.camera_pose(cam)
+        f = nearest_faces(world_rays(rig._rays[cam.name], rot), eye, rig.painted).reshape(cam.height, cam.width)
+        e = np.zeros(f.shape, bool)
+        for a, b in ((np.s_[:, 1:], np.s_[:, :-1]), (np.s_[1:, :], np.s_[:-1, :])):
+            step = f[a] != f[b]
+            e[a] |= step
+            e[b] |= step
+        return e
 
     rig = CameraRig([parse_camera_spec("scene:320x240@15"), parse_camera_spec("wrist:320x240@15")], [0.5, 0.1, 0.3])
     with rig:
-        for q in ([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.3, 0.2, 0.0, -1.5, 0.0, 1.9, 0.8]):
+        for q in ([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.3, 0.2, 0.0, -1.5, 0.0, 1.9, 0.8],
+                  [-0.8, 0.5, 0.3, -1.2, 0.2, 1.2, 0.0], [1.2, 0.9, -0.5, -0.8, 0.5, 2.5, 1.5]):
             painted = rig.render(q)
-            shape = pb.createVisualShape(pb.GEOM_BOX, halfExtents=(FLOOR_HALF, FLOOR_HALF, 0.01),
-                                         rgbaColor=[0.42, 0.44, 0.48, 1.0], physicsClientId=rig.client)
-            box = pb.createMultiBody(0.0, -1, shape, basePosition=(0.0, 0.0, FLOOR_Z - 0.01), physicsClientId=rig.client)
+            boxes = [pb.createMultiBody(0.0, -1, pb.createVisualShape(pb.GEOM_BOX, halfExtents=b.half_extents,
+                                                                      rgbaColor=list(b.rgba), physicsClientId=rig.client),
+                                        basePosition=b.center, physicsClientId=rig.client) for b in rig.painted]
             drawn = rig.render(q)
-            pb.removeBody(box, physicsClientId=rig.client)
-            for name in painted:
-                differ = (painted[name] != drawn[name]).any(axis=2)
-                assert differ.mean() < 0.005, (name, int(differ.sum()))
-            floor = (painted["scene"] == FLOOR_RGB).all(axis=2)
-            assert floor.mean() > 0.1, floor.mean()        # the scene camera sees the floor around the table
+            for body in boxes:
+                pb.removeBody(body, physicsClientId=rig.client)
+            for cam in rig.cameras:
+                differ = (painted[cam.name] != drawn[cam.name]).any(axis=2)
+                off_edges = differ & ~face_edges(rig, cam)
+                assert differ.mean() < 0.01, (cam.name, q, int(differ.sum()))
+                assert off_edges.sum() <= 8, (cam.name, q, int(off_edges.sum()))
+            # not vacuous: the table's top and the floor's fill a good part of the scene camera's image
+            table_top, floor_top = rig._palette[1 + 5], rig._palette[1 + 6 + 5]
+            scene = painted["scene"]
+            packed = np.dstack([scene, np.full(scene.shape[:2], 255, np.uint8)]).view(np.uint32)[:, :, 0]
+            assert (packed == table_top).mean() > 0.2 and (packed == floor_top).mean() > 0.1
+
+def test_the_live_camera_process_takes_only_idle_cpu_and_a_recorders_runs_at_full_speed():
+    """Beside a running robot the renderer is in SCHED_IDLE: a niced renderer woke with the scheduler's
+    credit for its sleep and held the core through the first milliseconds of every render, where most
+    late ticks fell (bench/results/experiments.md). A recorder's renderer has no tick to give way to."""
+    import os
+
+    from sim.faces.camera import RenderProcess
+
+    live = RenderProcess([parse_camera_spec("scene:64x48@5")])
+    recorder = RenderProcess([parse_camera_spec("scene:64x48@5")], background=False)
+    try:
+        assert os.sched_getscheduler(live.proc.pid) == os.SCHED_IDLE
+        assert os.sched_getscheduler(recorder.proc.pid) == os.SCHED_OTHER
+        assert os.getpriority(os.PRIO_PROCESS, recorder.proc.pid) == os.getpriority(os.PRIO_PROCESS, 0)
+        live.request(1, 0.5, READY_Q, ["scene"])            # and the idle-class process still renders
+        reply = live.reply(30.0)
+        assert reply is not None and reply[0] == 1 and reply[1][0][0] == "scene"
+    finally:
+        live.kill()
+        recorder.kill()

@@ -13,7 +13,7 @@ and the camera in the 3D panel), ``collect teleop`` and ``collect record --from-
 Where the work happens. The tick thread only calls :meth:`CameraFace.on_tick` (one tuple assignment).
 The face's scheduler thread wakes when the next camera is due, takes the newest state's joint angles
 and sends them (~100 bytes) to the **camera process** (:func:`sim.world.camera.serve_renders`, started
-with ``spawn``, its priority lowered), which poses a visual copy of the arm, renders with PyBullet's
+with ``spawn``, in the idle scheduling class), which poses a visual copy of the arm, renders with PyBullet's
 TinyRenderer, JPEG-encodes and builds the payloads; the scheduler publishes what comes back. Rendering
 and encoding take no CPU of the robot's process and never the GIL its tick needs. A camera that cannot
 keep its rate drops frames (late ones are skipped, the schedule restarts); :meth:`CameraFace.stats`
@@ -74,11 +74,11 @@ def check_unique(specs: Sequence[CameraSpec]) -> None:
 class RenderProcess:
     """The camera process and its pipe: ``request`` a render, ``reply`` takes the answer."""
 
-    def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None, nice: int = 10,
+    def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None, background: bool = True,
                  stop: threading.Event | None = None):
         self.cameras = list(cameras)
         self.target = None if target is None else [float(v) for v in target]
-        self.nice = nice
+        self.background = background
         self._ctx = mp.get_context("spawn")     # never fork a process with zenoh's and PyBullet's threads
         self.proc = None
         self.conn = None
@@ -90,7 +90,7 @@ class RenderProcess:
         """Start the process and wait until it has loaded the arm; False (and no process) if ``stop`` was
         set meanwhile — a stop during start-up is not kept waiting for it (it takes seconds on a busy machine)."""
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=serve_renders, args=(child, self.cameras, self.target, self.nice),
+        proc = self._ctx.Process(target=serve_renders, args=(child, self.cameras, self.target, self.background),
                                  name="camera-render", daemon=True)
         with signal_mask_kept():            # the tick's thread must stay out of reach of SIGINT/SIGTERM
             proc.start()
@@ -333,7 +333,7 @@ class RenderPipeline:
         self.cameras = list(cameras)
         self.names = [c.name for c in self.cameras]
         self.depth = depth
-        self.renderer = RenderProcess(self.cameras, target, nice=0)   # no tick to give way to: full speed
+        self.renderer = RenderProcess(self.cameras, target, background=False)   # no tick to give way to
         self._in_flight = 0
         self._req = 0
         self.frames = 0

@@ -43,7 +43,7 @@ JPEG_QUALITY = 90
 CAMERA_FRAME_SUFFIX = "_camera"   # optical frame of camera NAME: NAME_camera
 FLOOR_Z = -0.75                   # m: the floor's top, under the table
 FLOOR_HALF = 3.0                  # m: the floor's half side, about the world origin
-FLOOR_RGB = (100, 105, 114)       # TinyRenderer's colour of a 0.42/0.44/0.48 box top, lit, no shadow
+FLOOR_RGBA = (0.42, 0.44, 0.48, 1.0)
 
 
 class CameraSpecError(ValueError):
@@ -221,28 +221,32 @@ class CameraRig:
     Owns a PyBullet DIRECT client (made in the constructor: use the rig from one thread). ``render(q)``
     returns an (H, W, 3) uint8 image per camera, deterministic for the same ``q``.
 
-    The floor is painted, not drawn: TinyRenderer's time grows with the pixels each body covers, hidden
-    ones included, and a floor behind everything cost a fifth of each frame (5–6 ms). A flat floor without
-    shadows renders as one colour, so the pixels no body covers whose ray meets the floor's square
-    (z = ``FLOOR_Z``, ±``FLOOR_HALF``) get ``FLOOR_RGB`` — the image the floor box gave (a test
-    compares them)."""
+    The table and the floor are painted, not drawn: TinyRenderer's time grows with the pixels each
+    triangle covers, hidden ones included, and the two boxes behind everything cost two thirds of a frame
+    (6 of 10 ms for ``scene``, 13 of 19 ms for ``wrist`` close over the table top). Without shadows a box
+    face renders as one colour (TinyRenderer's light is fixed in the world), so each pixel no drawn body
+    covers gets the colour of the nearest face of :func:`scene_boxes` its ray meets — the colour TinyRenderer
+    itself gives that face, read once at start-up (:func:`face_colours`); the image is the one the boxes
+    gave but for pixels along their edges (a test compares them). A camera fixed in the world paints its
+    background once. What is painted is always behind what is drawn: the arm stays above the table top
+    and the floor."""
 
     def __init__(self, cameras: Sequence[CameraSpec], target: Sequence[float] | None = None):
         import pybullet as pb
         import pybullet_data
 
         from sim.world.panda import ARM_JOINTS, FINGER_JOINTS, FINGER_OPENING, URDF
-        from sim.world.scene import TABLE_CENTER, TABLE_HALF_EXTENTS
 
         self.cameras = list(cameras)
         self._pb = pb
+        self.painted = scene_boxes()
+        clear, faces = face_colours(self.painted)
+        # RGBA pixels packed in uint32, as the renderer returns them: index 1 + nearest_faces()
+        rgb = np.vstack([clear[None], faces.reshape(-1, 3)])
+        self._palette = np.hstack([rgb, np.full((len(rgb), 1), 255, np.uint8)]).view(np.uint32).ravel()
         self.client = c = pb.connect(pb.DIRECT)
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
-        box = lambda half, rgba: pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba,  # noqa: E731
-                                                      physicsClientId=c)
         # visual bodies only (mass 0, no collision shape): nothing here simulates
-        pb.createMultiBody(0.0, -1, box(TABLE_HALF_EXTENTS, [0.62, 0.5, 0.38, 1.0]), basePosition=TABLE_CENTER,
-                           physicsClientId=c)
         if target is not None:
             sphere = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.15, 0.15, 1.0],
                                           physicsClientId=c)
@@ -260,6 +264,8 @@ class CameraRig:
                 raise CameraSpecError(f"camera {cam.name}: the Panda has no link {parent!r}")
             self._link_of[cam.name] = links.get(parent)
         self._rays = {cam.name: pixel_rays(cam) for cam in self.cameras}
+        self._background = {cam.name: self.background(cam, *self.camera_pose(cam))     # painted once
+                            for cam in self.cameras if self._link_of[cam.name] is None}
         self._proj = {cam.name: pb.computeProjectionMatrixFOV(cam.preset.fov_y_deg, cam.width / cam.height,
                                                               cam.preset.near, cam.preset.far)
                       for cam in self.cameras}
@@ -290,15 +296,17 @@ class CameraRig:
         view = pb.computeViewMatrix(eye.tolist(), (eye + rot[:, 2]).tolist(), (-rot[:, 1]).tolist())
         w, h, rgba, _, seg = pb.getCameraImage(cam.width, cam.height, view, self._proj[cam.name],
                                                renderer=pb.ER_TINY_RENDERER, shadow=0, physicsClientId=self.client)
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
-        empty = np.flatnonzero(np.asarray(seg).reshape(-1) < 0)     # pixels no body covers
-        ray = self._rays[cam.name][empty] @ rot.T                    # their view rays, in the world
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (FLOOR_Z - eye[2]) / ray[:, 2]
-            x, y = eye[0] + t * ray[:, 0], eye[1] + t * ray[:, 1]
-            on_floor = (t > 0) & (np.abs(x) <= FLOOR_HALF) & (np.abs(y) <= FLOOR_HALF)
-        rgb.reshape(-1, 3)[empty[on_floor]] = FLOOR_RGB
-        return rgb
+        drawn = np.ascontiguousarray(rgba, dtype=np.uint8).reshape(h, w, 4).view(np.uint32)[:, :, 0]
+        background = self._background.get(cam.name)
+        if background is None:
+            background = self.background(cam, eye, rot)
+        empty = np.asarray(seg).reshape(h, w) < 0                    # pixels no drawn body covers
+        return np.where(empty, background, drawn).view(np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    def background(self, cam: CameraSpec, eye: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """(H, W) RGBA packed in uint32: what camera ``cam`` at pose (eye, rot) sees of the painted boxes."""
+        faces = nearest_faces(world_rays(self._rays[cam.name], rot), eye, self.painted)
+        return self._palette[faces + 1].reshape(cam.height, cam.width)
 
     def render(self, q: Sequence[float], names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Pose the arm at ``q`` (7 joint angles) and render the cameras ``names`` (default: all)."""
@@ -315,6 +323,105 @@ class CameraRig:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box of the world: corners ``lo`` < ``hi`` (m) and colour (r, g, b, a in [0, 1])."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+    rgba: tuple[float, float, float, float]
+
+    @property
+    def half_extents(self) -> list[float]:
+        return [(h - l) / 2 for l, h in zip(self.lo, self.hi)]
+
+    @property
+    def center(self) -> list[float]:
+        return [(h + l) / 2 for l, h in zip(self.lo, self.hi)]
+
+
+def scene_boxes() -> tuple[Box, ...]:
+    """What the rig paints instead of drawing: the table, the floor."""
+    from sim.world.scene import TABLE_CENTER, TABLE_HALF_EXTENTS, TABLE_RGBA
+
+    table = Box(tuple(c - h for c, h in zip(TABLE_CENTER, TABLE_HALF_EXTENTS)),
+                tuple(c + h for c, h in zip(TABLE_CENTER, TABLE_HALF_EXTENTS)), TABLE_RGBA)
+    floor = Box((-FLOOR_HALF, -FLOOR_HALF, FLOOR_Z - 0.02), (FLOOR_HALF, FLOOR_HALF, FLOOR_Z), FLOOR_RGBA)
+    return table, floor
+
+
+def face_colours(boxes: Sequence[Box]) -> tuple[np.ndarray, np.ndarray]:
+    """(clear colour (3,), face colours (len(boxes), 6, 3)) as TinyRenderer draws them, uint8.
+
+    Faces are numbered 2·axis + (0 for the low side, 1 for the high side): -x, +x, -y, +y, -z, +z. Each
+    face is rendered once, alone, in a DIRECT client of its own, by a narrow camera looking at its centre."""
+    import pybullet as pb
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        proj = pb.computeProjectionMatrixFOV(1.0, 1.0, 0.01, 10.0)
+        clear = np.asarray(pb.getCameraImage(4, 4, pb.computeViewMatrix([0, 0, 1], [0, 0, 0], [0, 1, 0]), proj,
+                                             renderer=pb.ER_TINY_RENDERER, shadow=0, physicsClientId=c)[2],
+                           dtype=np.uint8).reshape(-1, 4)[0, :3]
+        out = np.empty((len(boxes), 6, 3), np.uint8)
+        for b, box in enumerate(boxes):
+            shape = pb.createVisualShape(pb.GEOM_BOX, halfExtents=box.half_extents, rgbaColor=list(box.rgba),
+                                         physicsClientId=c)
+            body = pb.createMultiBody(0.0, -1, shape, basePosition=box.center, physicsClientId=c)
+            for face in range(6):
+                axis, high = divmod(face, 2)
+                centre = np.asarray(box.center)
+                centre[axis] = box.hi[axis] if high else box.lo[axis]
+                eye = centre.copy()
+                eye[axis] += 0.3 if high else -0.3
+                up = [0.0, 0.0, 1.0] if axis != 2 else [1.0, 0.0, 0.0]
+                rgba = pb.getCameraImage(4, 4, pb.computeViewMatrix(eye.tolist(), centre.tolist(), up), proj,
+                                         renderer=pb.ER_TINY_RENDERER, shadow=0, physicsClientId=c)[2]
+                out[b, face] = np.asarray(rgba, dtype=np.uint8).reshape(-1, 4)[5, :3]
+            pb.removeBody(body, physicsClientId=c)
+        return clear, out
+    finally:
+        pb.disconnect(physicsClientId=c)
+
+
+def world_rays(rays: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The world components (dx, dy, dz) of optical-frame rays ``(N, 3)`` (z = 1) turned by ``rot``.
+
+    Written out rather than ``rays @ rot.T``: that product goes to BLAS, whose threads would take both
+    cores from the robot's tick for a 3x3 rotation."""
+    x, y = rays[:, 0], rays[:, 1]
+    r = rot.astype(np.float32)
+    return tuple(r[i, 0] * x + r[i, 1] * y + r[i, 2] for i in range(3))   # type: ignore[return-value]
+
+
+def nearest_faces(rays: Sequence[np.ndarray], eye: np.ndarray, boxes: Sequence[Box]) -> np.ndarray:
+    """Per ray, ``6·box + face`` of the nearest face of ``boxes`` it meets, −1 where it meets none.
+
+    ``rays`` are view directions in the world from ``eye``, by component (:func:`world_rays`). From
+    outside a box only the faces towards the eye can be met first, at most one per axis: ray
+    ``eye + t·d`` meets the plane of that face at ``t = (plane − eye[a]) / d[a]``, inside the face if its
+    other two coordinates are within the box; the smallest such ``t > 0`` wins."""
+    best = np.full(len(rays[0]), np.inf, np.float32)
+    faces = np.full(len(rays[0]), -1, np.int32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for b, box in enumerate(boxes):
+            for axis in range(3):
+                if eye[axis] < box.lo[axis]:
+                    plane, face = box.lo[axis], 2 * axis
+                elif eye[axis] > box.hi[axis]:
+                    plane, face = box.hi[axis], 2 * axis + 1
+                else:
+                    continue                                    # the eye is between this axis's faces
+                t = np.float32(plane - eye[axis]) / rays[axis]
+                hit = (t > 0) & (t < best)
+                for other in (axis + 1) % 3, (axis + 2) % 3:
+                    x = t * rays[other] + np.float32(eye[other])
+                    hit &= (x >= box.lo[other]) & (x <= box.hi[other])
+                np.putmask(best, hit, t)
+                np.putmask(faces, hit, 6 * b + face)
+    return faces
 
 
 def pixel_rays(cam: CameraSpec) -> np.ndarray:
@@ -347,13 +454,34 @@ def render_payloads(rig: CameraRig, cam: CameraSpec, t: float, rgb: np.ndarray) 
             len(jpeg))
 
 
-def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, nice: int = 10) -> None:
+def yield_the_cpu() -> str:
+    """Put the calling process in Linux's ``SCHED_IDLE`` class (nice 19 where there is none); says which.
+
+    Why not only a high nice value: a niced process that sleeps between frames wakes with the scheduler's
+    credit for the time it slept, and EEVDF lets it run out its slice (~1 ms) before a waking tick or
+    policy gets the core back — most late ticks fell in the first milliseconds of each render. A waking
+    normal task always preempts an idle-class one at once (``bench/results/experiments.md``)."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (AttributeError, OSError):
+        try:
+            os.nice(19)
+        except OSError:
+            pass
+        return "nice 19"
+
+
+def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, background: bool = True) -> None:
     """The camera process's main: build a :class:`CameraRig`, then answer render requests until the
     pipe closes (the parent died or said ``None``).
 
     Request ``(req_id, t, q, names)`` -> reply ``(req_id, [(name, t, image, calibration, jpeg_bytes)],
     cpu_s)``; the first message sent is ``("ready", None, [], 0.0)``, or ``("error", text, [], 0.0)``.
-    The process lowers its own priority (``nice``): the robot's tick, in another process, comes first.
+    A ``background`` renderer (the live cameras beside a running robot) takes only CPU that nothing else
+    wants (:func:`yield_the_cpu`); a recorder's renderer, with no tick to give way to, runs at full speed.
     SIGINT and SIGTERM are ignored (a terminal's Ctrl-C, or a kill of the process group, reaches it too:
     the parent decides, by closing the pipe; if the parent dies the pipe closes and so does this)."""
     import os
@@ -362,10 +490,8 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, n
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        os.nice(nice)
-    except OSError:
-        pass
+    if background:
+        yield_the_cpu()
     try:
         rig = CameraRig(cameras, target)
     except Exception as e:  # told to the parent, which fails loudly with it

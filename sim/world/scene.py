@@ -26,6 +26,7 @@ from sim.world.panda import Panda
 GRAVITY = 9.81
 TABLE_HALF_EXTENTS = (0.7, 0.8, 0.025)    # m; top surface at z = 0
 TABLE_CENTER = (0.4, 0.0, -0.025)
+TABLE_RGBA = (0.62, 0.5, 0.38, 1.0)
 # the GUI's camera (distance m, yaw deg, pitch deg, target): the workspace in front of the robot, where
 # the tasks' targets and paths are, and the table's near half
 GUI_CAMERA = (1.15, 50.0, -32.0, (0.45, 0.0, 0.18))
@@ -65,7 +66,7 @@ class World:
             baseCollisionShapeIndex=pb.createCollisionShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS,
                                                             physicsClientId=c),
             baseVisualShapeIndex=pb.createVisualShape(pb.GEOM_BOX, halfExtents=TABLE_HALF_EXTENTS,
-                                                      rgbaColor=[0.62, 0.5, 0.38, 1.0], physicsClientId=c),
+                                                      rgbaColor=list(TABLE_RGBA), physicsClientId=c),
             basePosition=TABLE_CENTER, physicsClientId=c)
         self.t = 0.0
         self.steps = 0
