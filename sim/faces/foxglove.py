@@ -90,6 +90,7 @@ from sim.bus.messages import (
     vec3,
 )
 from sim.faces.meshes import PandaAssets, robot_description
+from sim.process import take_only_idle_cpu
 
 log = logging.getLogger("sim.faces.foxglove")
 
@@ -393,7 +394,9 @@ class LiveView:
     def _view_loop(self) -> None:
         """Frames at ``rate`` Hz, or slower: the period stretches so that the frames take at most
         ``FRAME_CPU_SHARE`` of a core (their thread CPU, averaged): on a busy machine, or with a scene that
-        costs more, the view gives up frames, not the robot's ticks (it shares their process and its GIL)."""
+        costs more, the view gives up frames, not the robot's ticks (it shares their process and its GIL).
+        The thread takes only idle CPU (:func:`sim.process.take_only_idle_cpu`)."""
+        take_only_idle_cpu()
         period = min_period = 1.0 / self.settings.rate
         path: deque = deque(maxlen=int(PATH_SECONDS * self.settings.rate))
         last_seq, last_static, last_stats = -1, 0.0, 0.0
@@ -573,6 +576,7 @@ class LiveView:
                                 message=message, name=name, file=file, line=line), log_time=int(created * 1e9))
 
     def _info_loop(self) -> None:
+        take_only_idle_cpu()
         while not self._stop.wait(1.0):
             try:
                 info = self.overlay.info()

@@ -454,26 +454,6 @@ def render_payloads(rig: CameraRig, cam: CameraSpec, t: float, rgb: np.ndarray) 
             len(jpeg))
 
 
-def yield_the_cpu() -> str:
-    """Put the calling process in Linux's ``SCHED_IDLE`` class (nice 19 where there is none); says which.
-
-    Why not only a high nice value: a niced process that sleeps between frames wakes with the scheduler's
-    credit for the time it slept, and EEVDF lets it run out its slice (~1 ms) before a waking tick or
-    policy gets the core back — most late ticks fell in the first milliseconds of each render. A waking
-    normal task always preempts an idle-class one at once (``bench/results/experiments.md``)."""
-    import os
-
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
-    except (AttributeError, OSError):
-        try:
-            os.nice(19)
-        except OSError:
-            pass
-        return "nice 19"
-
-
 def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, background: bool = True) -> None:
     """The camera process's main: build a :class:`CameraRig`, then answer render requests until the
     pipe closes (the parent died or said ``None``).
@@ -481,7 +461,8 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, b
     Request ``(req_id, t, q, names)`` -> reply ``(req_id, [(name, t, image, calibration, jpeg_bytes)],
     cpu_s)``; the first message sent is ``("ready", None, [], 0.0)``, or ``("error", text, [], 0.0)``.
     A ``background`` renderer (the live cameras beside a running robot) takes only CPU that nothing else
-    wants (:func:`yield_the_cpu`); a recorder's renderer, with no tick to give way to, runs at full speed.
+    wants (:func:`sim.process.take_only_idle_cpu`); a recorder's, with no tick to give way to, runs at
+    full speed.
     SIGINT and SIGTERM are ignored (a terminal's Ctrl-C, or a kill of the process group, reaches it too:
     the parent decides, by closing the pipe; if the parent dies the pipe closes and so does this)."""
     import os
@@ -491,7 +472,8 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, b
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if background:
-        yield_the_cpu()
+        from sim.process import take_only_idle_cpu
+        take_only_idle_cpu()
     try:
         rig = CameraRig(cameras, target)
     except Exception as e:  # told to the parent, which fails loudly with it
