@@ -1,5 +1,5 @@
 """What every long-running node does to its own process: how it stops, how it gives memory back, and
-which of its threads give way to the 1 kHz loop.
+which processes give way to the 1 kHz loop.
 
 **Stopping** (:func:`stop_on_signals`). A node stops within 2 s of SIGINT or SIGTERM, however the signal
 lands (DESIGN §6). Python's own handling cannot promise that: the C handler runs in whichever thread
@@ -30,13 +30,15 @@ temporaries — a model check's sample batches, a multi-megabyte payload — com
 in the process's RSS after they are freed. With the threshold fixed they are mapped and unmapped, so
 a node's memory returns to its working set after a burst. The hot paths allocate only small blocks.
 
-**Giving way** (:func:`take_only_idle_cpu`). Work that wakes periodically beside the loop — the camera
-renderer, the Foxglove view's frames, the ROS 2 face's 100 Hz messages — runs in Linux's ``SCHED_IDLE``
-class. A high nice value is not enough: a niced thread that slept since its last burst wakes with the
-scheduler's credit for that sleep, and EEVDF lets it run out its slice before a waking tick or policy
-gets the core back; an idle-class thread is preempted by any waking normal one at once. On two cores
-with the loop taking about a core, the idle class still gets most of the other
-(``bench/results/experiments.md``: two cameras +8.1 → +0.03 points of late ticks).
+**Giving way** (:func:`take_only_idle_cpu`). A process that wakes periodically beside the loop — the
+camera renderer — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
+process that slept since its last burst wakes with the scheduler's credit for that sleep, and EEVDF
+lets it run out its slice before a waking tick or policy gets the core back; an idle-class one is
+preempted by any waking normal task at once (``bench/results/experiments.md``: two cameras +8.1 →
++0.03 points of late ticks). Only a *process* of its own may do this, never a thread beside the tick:
+an idle-class thread preempted while it holds the GIL keeps the tick waiting for as long as the machine
+is busy (two CPU hogs: tick gaps of up to 250 ms with the Foxglove view's thread in the idle class,
+9 ms with it in the normal class).
 """
 
 from __future__ import annotations
@@ -173,8 +175,8 @@ def return_large_blocks_to_the_os() -> bool:
 
 def take_only_idle_cpu() -> str:
     """Put the calling thread — and the threads it starts afterwards — in ``SCHED_IDLE`` (nice 19 where
-    the class is missing); returns which. Never for a thread the loop waits on (the tick, the policy's
-    control thread, a command path): it could starve behind them on a busy machine, by design."""
+    the class is missing); returns which. For a process whose every thread may wait while the machine
+    is busy (module doc: never a thread that shares a GIL with the tick)."""
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # 0: this thread (Linux: per thread)
         return "SCHED_IDLE"

@@ -361,3 +361,34 @@ def test_the_live_camera_process_takes_only_idle_cpu_and_a_recorders_runs_at_ful
     finally:
         live.kill()
         recorder.kill()
+
+
+def test_a_stopped_camera_process_counts_as_hung_and_a_rendering_one_as_working():
+    """The scheduler waits past its reply timeout only for a renderer that is starved (runnable, or
+    using CPU), never for one that makes no progress (here: stopped with SIGSTOP)."""
+    import os
+    import signal
+    import time
+
+    from sim.faces.camera import RenderProcess
+
+    proc = RenderProcess([parse_camera_spec("scene:320x240@5")])
+    try:
+        os.kill(proc.proc.pid, signal.SIGSTOP)
+        proc.request(1, 0.5, READY_Q, ["scene"])
+        time.sleep(0.2)
+        assert not proc.working()
+        assert proc.reply(0.2) is None
+        os.kill(proc.proc.pid, signal.SIGCONT)
+        reply = proc.reply(30.0)
+        assert reply is not None and reply[0] == 1
+        busy = False                            # renders back to back: caught runnable or having used CPU
+        for k in range(2, 40):
+            proc.request(k, 0.5, READY_Q, ["scene"])
+            time.sleep(0.002)
+            busy = busy or proc.working()
+            assert proc.reply(30.0)[0] == k
+        assert busy
+    finally:
+        os.kill(proc.proc.pid, signal.SIGCONT)
+        proc.kill()

@@ -53,17 +53,6 @@ async def _connect(port: int, proc) -> FoxgloveClient:
     raise AssertionError("the Foxglove view never listened")
 
 
-def _scheduling_classes(pid: int) -> dict[int, int]:
-    """Scheduling class of each thread of process ``pid`` (Linux: per thread)."""
-    out = {}
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            out[int(tid)] = os.sched_getscheduler(int(tid))
-        except OSError:        # a thread that ended meanwhile
-            pass
-    return out
-
-
 def _positions(client: FoxgloveClient, got) -> np.ndarray:
     out = []
     for r in got:
@@ -94,12 +83,8 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
         await c.close()
         return c, before, moving, after
 
-    with sim_with_view("--ros2", "--ros-rate", "100") as (port, proc):
+    with sim_with_view() as (port, proc):
         c, before, moving, after = asyncio.run(session(port, proc))
-        classes = _scheduling_classes(proc.pid)
-    # the view's frames, its info and the ROS 2 face's 100 Hz messages give way to the loop; the tick does not
-    assert classes[proc.pid] == os.SCHED_OTHER, classes
-    assert sum(c == os.SCHED_IDLE for c in classes.values()) >= 2, classes
     seen = {r.topic for r in before}
     assert TOPICS - {"/panda/policy/info", "/log"} <= seen, f"no messages on {TOPICS - seen}"
 

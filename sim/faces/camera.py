@@ -83,6 +83,7 @@ class RenderProcess:
         self.proc = None
         self.conn = None
         self.restarts = 0
+        self._cpu_mark: int | None = None      # the process's CPU ticks at the last request (see working)
         self.stop = stop
         self.start()
 
@@ -117,6 +118,8 @@ class RenderProcess:
         return True
 
     def request(self, req_id: int, t: float, q: Sequence[float], names: Sequence[str]) -> None:
+        stat = self._proc_stat()
+        self._cpu_mark = None if stat is None else stat[1]
         try:
             self.conn.send((req_id, float(t), [float(v) for v in q], list(names)))
         except (BrokenPipeError, OSError):
@@ -132,6 +135,24 @@ class RenderProcess:
             return self.conn.recv()
         except (EOFError, OSError):
             raise CameraError(f"the camera process died (exit code {self.proc.exitcode})") from None
+
+    def _proc_stat(self) -> tuple[str, int] | None:
+        """(state letter, utime + stime in clock ticks) of the process (stat(5)), None if unreadable."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return fields[0], int(fields[11]) + int(fields[12])
+        except (OSError, AttributeError, IndexError, ValueError):
+            return None
+
+    def working(self) -> bool:
+        """Whether the process is runnable or used CPU since the last request or call: starved, not hung."""
+        stat = self._proc_stat()
+        if stat is None:
+            return False
+        state, cpu = stat
+        progressed, self._cpu_mark = cpu != self._cpu_mark, cpu
+        return state == "R" or progressed
 
     def restart(self) -> None:
         self.kill()
@@ -266,7 +287,12 @@ class CameraFace:
             while reply is None and not self._stop.is_set():
                 reply = self.renderer.reply(min(0.1, max(0.0, t_end - time.monotonic())))
                 if reply is None and time.monotonic() > t_end:
-                    raise CameraError(f"the camera process did not answer within {REPLY_TIMEOUT:.0f} s")
+                    if not self.renderer.working():
+                        raise CameraError(f"the camera process did not answer within {REPLY_TIMEOUT:.0f} s")
+                    # runnable but starved: the machine is busy and the renderer takes only idle CPU
+                    log.warning("cameras: no frame for %.0f s, the machine is busy (the renderer waits for "
+                                "idle CPU)", REPLY_TIMEOUT)
+                    t_end = time.monotonic() + REPLY_TIMEOUT
             if reply is None:
                 return
             _, frames, cpu = reply

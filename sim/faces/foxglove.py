@@ -90,7 +90,6 @@ from sim.bus.messages import (
     vec3,
 )
 from sim.faces.meshes import PandaAssets, robot_description
-from sim.process import take_only_idle_cpu
 
 log = logging.getLogger("sim.faces.foxglove")
 
@@ -394,9 +393,7 @@ class LiveView:
     def _view_loop(self) -> None:
         """Frames at ``rate`` Hz, or slower: the period stretches so that the frames take at most
         ``FRAME_CPU_SHARE`` of a core (their thread CPU, averaged): on a busy machine, or with a scene that
-        costs more, the view gives up frames, not the robot's ticks (it shares their process and its GIL).
-        The thread takes only idle CPU (:func:`sim.process.take_only_idle_cpu`)."""
-        take_only_idle_cpu()
+        costs more, the view gives up frames, not the robot's ticks (it shares their process and its GIL)."""
         period = min_period = 1.0 / self.settings.rate
         path: deque = deque(maxlen=int(PATH_SECONDS * self.settings.rate))
         last_seq, last_static, last_stats = -1, 0.0, 0.0
@@ -576,7 +573,6 @@ class LiveView:
                                 message=message, name=name, file=file, line=line), log_time=int(created * 1e9))
 
     def _info_loop(self) -> None:
-        take_only_idle_cpu()
         while not self._stop.wait(1.0):
             try:
                 info = self.overlay.info()

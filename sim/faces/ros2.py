@@ -49,7 +49,6 @@ from sim.bus.boundary import DropLog, Inbox
 from sim.bus.messages import EE_FRAME, WORLD_FRAME, ForeignMessage, Keys, MessageError, RobotState, VelocityCommand
 from sim.bus.rmw_zenoh import Qos, RosNode, attachment_of, check_node_name, decode_attachment
 from sim.bus.transport import json_encoding
-from sim.process import take_only_idle_cpu
 from sim.supervisor import supervise
 
 log = logging.getLogger("sim.faces.ros2")
@@ -182,8 +181,6 @@ class RobotRosFace:
         from sim.pacer import Pacer
 
         pacer = None if self.every_tick else Pacer(1.0 / self.settings.rate)
-        if pacer is not None:          # a face beside the loop, not the loop itself (sim.process: giving way)
-            take_only_idle_cpu()
         last, sent = None, 0.0
         while not self._stop.is_set():
             if pacer is None:

@@ -471,14 +471,19 @@ def serve_renders(conn, cameras: list[CameraSpec], target: list[float] | None, b
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if background:
-        from sim.process import take_only_idle_cpu
-        take_only_idle_cpu()
+    if background:          # loading the arm at nice 10, so that a busy machine does not starve the start
+        try:
+            os.nice(10)
+        except OSError:
+            pass
     try:
         rig = CameraRig(cameras, target)
     except Exception as e:  # told to the parent, which fails loudly with it
         conn.send(("error", f"{type(e).__name__}: {e}", [], 0.0))
         return
+    if background:
+        from sim.process import take_only_idle_cpu
+        take_only_idle_cpu()
     by_name = {c.name: c for c in cameras}
     conn.send(("ready", None, [], 0.0))
     with rig:
