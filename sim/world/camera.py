@@ -222,8 +222,8 @@ class CameraRig:
     returns an (H, W, 3) uint8 image per camera, deterministic for the same ``q``.
 
     The table and the floor are painted, not drawn: TinyRenderer's time grows with the pixels each
-    triangle covers, hidden ones included, and the two boxes behind everything cost two thirds of a frame
-    (6 of 10 ms for ``scene``, 13 of 19 ms for ``wrist`` close over the table top). Without shadows a box
+    triangle covers, hidden ones included, and the two boxes behind everything cost most of a frame
+    (``bench/results/experiments.md``). Without shadows a box
     face renders as one colour (TinyRenderer's light is fixed in the world), so each pixel no drawn body
     covers gets the colour of the nearest face of :func:`scene_boxes` its ray meets — the colour TinyRenderer
     itself gives that face, read once at start-up (:func:`face_colours`); the image is the one the boxes
