@@ -1,17 +1,18 @@
 """``foxglove`` benchmark: the live view's channels, and what the view costs the robot's 1 kHz loop.
 
-One run, in alternating pairs (``pairs`` times): the closed loop ``sim run`` + ``serve start`` at
-1 kHz over zenoh (loopback), once without the view and once with ``sim run --foxglove`` and a
-third-party client (:mod:`bench.foxglove_client`) subscribed to every channel. Per part:
+One run, in alternating rounds (``pairs`` times): the closed loop ``sim run`` + ``serve start`` at
+1 kHz over zenoh (loopback), once without a view, once with the view in the robot's process
+(``sim run --foxglove``) and once with it in a process of its own (``sim view``, idle class), each
+view with a third-party client (:mod:`bench.foxglove_client`) subscribed to every channel. Per part:
 
 - **late ticks** (the node's own count): ticks that went on without the answer to their own state;
 - **behind schedule**: ticks published more than 1 ms after their slot on the 1 kHz grid;
 - **tick rate** and pacer overruns;
-- with the view: per channel the message rate at the client and the latency — client receive time
-  minus the instant the robot handed the state over (the message's log time): the age of what a
-  person sees.
+- with a view: per channel the message rate at the client and the latency — client receive time
+  minus the message's log time (the instant the robot handed the state over, or for ``sim view`` the
+  instant the state arrived in the view's process): the age of what a person sees.
 
-Medians over the pairs; the late-tick difference (view − none) is taken within each pair.
+Medians over the rounds; each view's late-tick difference (view − none) is taken within its round.
 Results: ``foxglove.json`` and ``foxglove.md``.
 """
 
@@ -39,7 +40,11 @@ class Settings:
     pairs: int = 2
 
 
-def _part(model: Path, view: bool, s: Settings, tmp: Path, k: int) -> dict:
+NONE, IN_ROBOT, OWN_PROCESS = "none", "in the robot", "sim view"
+VIEWS = (NONE, IN_ROBOT, OWN_PROCESS)
+
+
+def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
     from serve.bench import python_process, sim_stats
     from serve.policy import wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
@@ -55,15 +60,24 @@ def _part(model: Path, view: bool, s: Settings, tmp: Path, k: int) -> dict:
         fport = free_port()
         args = ["-m", "sim.cli", "run", "--robot", robot, "--duration", str(s.duration + s.warmup),
                 "--start", "0.55,0.05,0.33", "--tick-log", str(log), "--connect", f"tcp/127.0.0.1:{port}"]
-        if view:
+        viewer = None
+        if view == IN_ROBOT:
             args += ["--foxglove", f"127.0.0.1:{fport}"]
+        elif view == OWN_PROCESS:
+            vport = free_port()
+            args += ["--listen", f"tcp/127.0.0.1:{vport}"]
         sim = python_process(*args, stderr=subprocess.PIPE)
-        if view:
-            channels = asyncio.run(_watch(fport, sim, s))
+        if view == OWN_PROCESS:
+            viewer = python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{fport}",
+                                    "--connect", f"tcp/127.0.0.1:{vport}", stderr=subprocess.DEVNULL)
+        if view != NONE:
+            channels = asyncio.run(_watch(fport, viewer or sim, s))
         _, err = sim.communicate(timeout=s.duration * 5 + 120)
     finally:
-        policy.send_signal(signal.SIGINT)
-        policy.wait(timeout=30)
+        for p in (viewer, policy):
+            if p is not None:
+                p.send_signal(signal.SIGINT)
+                p.wait(timeout=30)
     stats = sim_stats(sim, err)
     return {"view": view, **loop_figures(read_tick_log(log), int(s.warmup * 1000)),
             "overruns": stats.get("overruns", 0),
@@ -86,7 +100,7 @@ def loop_figures(d: dict, k0: int) -> dict:
 async def _watch(port: int, sim: subprocess.Popen, s: Settings) -> dict:
     for _ in range(600):
         if sim.poll() is not None:
-            raise RuntimeError("sim run exited before its view came up")
+            raise RuntimeError(f"{' '.join(sim.args[2:4])} exited before its view came up")
         try:
             c = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}")
             break
@@ -139,30 +153,32 @@ def run(out_dir: str | Path = "bench/results", settings: Settings = Settings()) 
         tmp = Path(tmp_)
         model, _ = bench_model(tmp)
         for i in range(settings.pairs):
-            for view in (False, True):
-                print(f"foxglove bench: pair {i + 1}/{settings.pairs}, {'with' if view else 'without'} the view "
+            for view in VIEWS:
+                print(f"foxglove bench: round {i + 1}/{settings.pairs}, view: {view} "
                       f"({settings.duration:g} s at 1 kHz) ...", file=sys.stderr)
                 parts.append(_part(model, view, settings, tmp, len(parts)))
-    without = [p for p in parts if not p["view"]]
-    with_view = [p for p in parts if p["view"]]
+    by_view = {v: [p for p in parts if p["view"] == v] for v in VIEWS}
     med = lambda ps, k: float(np.median([p[k] for p in ps]))   # noqa: E731
-    topics = sorted(set().union(*(p["channels"] for p in with_view)))
-    channels = {t: {k: float(np.median([p["channels"][t][k] for p in with_view if t in p["channels"]
-                                        and p["channels"][t][k] is not None]))
-                    for k in ("rate_hz", "latency_ms_p50", "latency_ms_p99", "bytes_mean")} for t in topics}
-    summary = {
-        "late_share_without": med(without, "late_share"), "late_share_with": med(with_view, "late_share"),
-        "late_share_increase": float(np.median([b["late_share"] - a["late_share"] for a, b in zip(without, with_view)])),
-        "behind_1ms_without": med(without, "behind_1ms_share"), "behind_1ms_with": med(with_view, "behind_1ms_share"),
-        "tick_rate_without": med(without, "tick_rate_hz"), "tick_rate_with": med(with_view, "tick_rate_hz"),
-        "sim_cpu_without": med(without, "cpu_percent"), "sim_cpu_with": med(with_view, "cpu_percent"),
-        "hand_over_us": hand_over_us(),
-    }
+    summary = {v: {"late_share": med(ps, "late_share"), "behind_1ms_share": med(ps, "behind_1ms_share"),
+                   "tick_rate_hz": med(ps, "tick_rate_hz"), "sim_cpu_percent": med(ps, "cpu_percent")}
+               for v, ps in by_view.items()}
+    for v in (IN_ROBOT, OWN_PROCESS):            # within each round: the same minute's machine
+        summary[v]["late_share_increase"] = float(np.median(
+            [b["late_share"] - a["late_share"] for a, b in zip(by_view[NONE], by_view[v])]))
+    summary["hand_over_us"] = hand_over_us()
+    channels = {v: _channel_medians(by_view[v]) for v in (IN_ROBOT, OWN_PROCESS)}
     result = {"settings": vars(settings), "summary": summary, "channels": channels, "parts": parts,
               "load_avg": list(_loadavg()), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     (out_dir / "foxglove.json").write_text(json.dumps(result, indent=1))
     (out_dir / "foxglove.md").write_text(markdown(result))
     return result
+
+
+def _channel_medians(parts: list[dict]) -> dict:
+    topics = sorted(set().union(*(p["channels"] for p in parts)))
+    return {t: {k: float(np.median([p["channels"][t][k] for p in parts if t in p["channels"]
+                                    and p["channels"][t][k] is not None]))
+                for k in ("rate_hz", "latency_ms_p50", "latency_ms_p99", "bytes_mean")} for t in topics}
 
 
 def _loadavg() -> tuple[float, float, float]:
@@ -172,33 +188,35 @@ def _loadavg() -> tuple[float, float, float]:
 
 def markdown(r: dict) -> str:
     s, st = r["summary"], r["settings"]
+    none, robot, own = s[NONE], s[IN_ROBOT], s[OWN_PROCESS]
     lines = [
         "# foxglove bench: the live view while the robot runs at 1 kHz (closed loop with `serve start`)",
         "",
-        f"{st['pairs']} pairs of {st['duration']:g} s (without / with `sim run --foxglove` and a subscribed "
-        f"third-party client), medians; load average at the end {r['load_avg'][0]:.1f} on 2 cores.",
+        f"{st['pairs']} rounds of {st['duration']:g} s (no view / `sim run --foxglove` / `sim view` in a process "
+        f"of its own, each view with a subscribed third-party client), medians; load average at the end "
+        f"{r['load_avg'][0]:.1f} on 2 cores.",
         "",
-        "| | without view | with view |",
-        "| --- | ---: | ---: |",
-        f"| late ticks (answer missed its tick) | {100 * s['late_share_without']:.2f} % | {100 * s['late_share_with']:.2f} % |",
-        f"| ticks > 1 ms behind schedule | {100 * s['behind_1ms_without']:.2f} % | {100 * s['behind_1ms_with']:.2f} % |",
-        f"| tick rate | {s['tick_rate_without']:.1f} Hz | {s['tick_rate_with']:.1f} Hz |",
-        f"| sim process CPU | {s['sim_cpu_without']:.0f} % | {s['sim_cpu_with']:.0f} % |",
-        f"| tick thread's cost of the view (one `on_tick` hand-over) | | {s['hand_over_us']:.2f} µs |",
+        "| | no view | view in the robot | `sim view` |",
+        "| --- | ---: | ---: | ---: |",
+        f"| late ticks (answer missed its tick) | {100 * none['late_share']:.2f} % | {100 * robot['late_share']:.2f} % "
+        f"| {100 * own['late_share']:.2f} % |",
+        f"| late ticks − no view's, per round (median) | | **{100 * robot['late_share_increase']:+.2f} points** "
+        f"| **{100 * own['late_share_increase']:+.2f} points** |",
+        f"| ticks > 1 ms behind schedule | {100 * none['behind_1ms_share']:.2f} % | "
+        f"{100 * robot['behind_1ms_share']:.2f} % | {100 * own['behind_1ms_share']:.2f} % |",
+        f"| tick rate | {none['tick_rate_hz']:.1f} Hz | {robot['tick_rate_hz']:.1f} Hz | {own['tick_rate_hz']:.1f} Hz |",
+        f"| sim process CPU | {none['sim_cpu_percent']:.0f} % | {robot['sim_cpu_percent']:.0f} % | "
+        f"{own['sim_cpu_percent']:.0f} % |",
+        f"| tick thread's cost of the view (one `on_tick` hand-over) | | {s['hand_over_us']:.2f} µs | |",
         "",
-        f"Late ticks with the view minus without, per pair (median): "
-        f"**{100 * s['late_share_increase']:+.2f} percentage points**.",
-        "",
-        "| channel | rate (Hz) | latency p50 (ms) | p99 (ms) | bytes |",
+        "| channel | rate (Hz) in the robot / `sim view` | latency p50 (ms) | p99 (ms) | bytes |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    for t, c in r["channels"].items():
-        lines.append(f"| `{t}` | {c['rate_hz']:.1f} | {c['latency_ms_p50']:.2f} | {c['latency_ms_p99']:.2f} | "
-                     f"{c['bytes_mean']:.0f} |")
-    lines += ["", "Latency: the client's receive time minus the instant the robot handed the state over "
-                  "(the message's log time), i.e. the age of what Foxglove shows."]
+    a, b = r["channels"][IN_ROBOT], r["channels"][OWN_PROCESS]
+    for t in sorted(set(a) | set(b)):
+        pair = lambda k, f: " / ".join(f.format(c[t][k]) if t in c else "–" for c in (a, b))  # noqa: E731
+        lines.append(f"| `{t}` | {pair('rate_hz', '{:.1f}')} | {pair('latency_ms_p50', '{:.2f}')} | "
+                     f"{pair('latency_ms_p99', '{:.2f}')} | {pair('bytes_mean', '{:.0f}')} |")
+    lines += ["", "Latency: the client's receive time minus the message's log time — in the robot's process the "
+                  "instant the robot handed the state over, in `sim view` the instant the state arrived there."]
     return "\n".join(lines) + "\n"
-
-
-if __name__ == "__main__":
-    print(json.dumps(run()["summary"], indent=1))

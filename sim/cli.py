@@ -5,6 +5,7 @@
     sim run --pushes human --task reach  start at the task's start pose, push the arm now and then
     sim run --ros2                       also a ROS 2 node (/panda_sim) for tools on rmw_zenoh
     sim run --camera scene:320x240@15 --camera wrist:320x240@15    images on panda/camera/*/image
+    sim view --connect tcp/127.0.0.1:7447 --foxglove 8765         the live view of a robot running elsewhere
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
 from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
 from sim.faces.camera import add_camera_argument
-from sim.faces.foxglove import add_foxglove_argument
+from sim.faces.foxglove import DEFAULT_HOST, DEFAULT_PORT, add_foxglove_argument, parse_endpoint
 
 
 def _position(text: str) -> tuple[float, float, float]:
@@ -96,6 +97,15 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--cmd-vel-hold", type=float, default=0.5, metavar="S",
                      help="s a /cmd_vel Twist stays in force; teleop tools send one per key press (default %(default)s)")
     add_zenoh_arguments(r)
+    v = sub.add_parser("view", help="the live view of a running robot, in a process of its own that takes only "
+                                    "idle CPU (Foxglove's WebSocket protocol)")
+    v.add_argument("--robot", default=DEFAULT_ROBOT, help="key prefix (default %(default)s)")
+    v.add_argument("--foxglove", type=parse_endpoint, default=(DEFAULT_HOST, DEFAULT_PORT), metavar="[HOST:]PORT",
+                   help="where the view listens (default %s:%d)" % (DEFAULT_HOST, DEFAULT_PORT))
+    v.add_argument("--task", default=None, help="draw this task's target and reference path (e.g. reach, massage)")
+    v.add_argument("--max-speed", type=float, default=VelocityLimits.max_speed,
+                   help="m/s: Teleop panel twists are bounded here too (default %(default)s)")
+    add_zenoh_arguments(v)
     return p
 
 
@@ -104,7 +114,33 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     with stop_on_signals("sim") as stop:       # first: before zenoh or any thread starts
-        return _run(args, stop)
+        return _view(args, stop) if args.command == "view" else _run(args, stop)
+
+
+def _view(args: argparse.Namespace, stop: threading.Event) -> int:
+    """``sim view``: the whole process in the idle class (before zenoh's threads start, so they are too).
+    Beside a 1 kHz loop on two cores the view then costs no late ticks; in the robot's process it
+    cannot give way like this (its thread would hold the GIL the tick needs: ``sim.process``)."""
+    logging.basicConfig(level=logging.INFO, format="sim view: %(levelname)s: %(message)s", stream=sys.stderr)
+    from sim.bus.messages import Keys
+    from sim.faces.foxglove import FaceError, task_overlay, watch_robot
+    from sim.process import take_only_idle_cpu
+
+    try:
+        limits = VelocityLimits(max_speed=args.max_speed)
+        overlay = task_overlay(args.task)
+    except (ValueError, KeyError) as e:
+        print(f"sim view: error: {first_line(e)}", file=sys.stderr)
+        return 2
+    logging.getLogger("sim.view").info("scheduling class: %s", take_only_idle_cpu())
+    try:
+        with open_session(options_from_args(args), stop) as session:
+            stats = watch_robot(session, Keys(args.robot), args.foxglove, overlay, limits, stop)
+    except (TransportError, FaceError, OSError) as e:
+        print(f"sim view: error: {first_line(e)}", file=sys.stderr)
+        return 2
+    print(json.dumps(stats), file=sys.stderr)
+    return 0
 
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:

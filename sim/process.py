@@ -31,7 +31,7 @@ in the process's RSS after they are freed. With the threshold fixed they are map
 a node's memory returns to its working set after a burst. The hot paths allocate only small blocks.
 
 **Giving way** (:func:`take_only_idle_cpu`). A process that wakes periodically beside the loop — the
-camera renderer — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
+camera renderer, ``sim view`` — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
 process that slept since its last burst wakes with the scheduler's credit for that sleep, and EEVDF
 lets it run out its slice before a waking tick or policy gets the core back; an idle-class one is
 preempted by any waking normal task at once (``bench/results/experiments.md``: two cameras +8.1 →
@@ -174,11 +174,20 @@ def return_large_blocks_to_the_os() -> bool:
 
 
 def take_only_idle_cpu() -> str:
-    """Put the calling thread — and the threads it starts afterwards — in ``SCHED_IDLE`` (nice 19 where
-    the class is missing); returns which. For a process whose every thread may wait while the machine
-    is busy (module doc: never a thread that shares a GIL with the tick)."""
+    """Put this process in ``SCHED_IDLE`` — every thread it has (Linux schedules threads, not processes)
+    and, inherited, every thread they start — or at nice 19 where the class is missing; returns which.
+    For a process whose every thread may wait while the machine is busy (module doc: never a process
+    with a thread that shares a GIL with the tick)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # 0: this thread (Linux: per thread)
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]                                                   # 0: the calling thread
+    try:
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            except ProcessLookupError:                               # a thread that has ended since
+                pass
         return "SCHED_IDLE"
     except (AttributeError, OSError):
         try:

@@ -14,6 +14,7 @@ import time
 from contextlib import contextmanager
 
 import numpy as np
+import pytest
 
 from bench.foxglove_client import FoxgloveClient, twist
 from sim.bus.transport import free_port
@@ -24,28 +25,41 @@ TOPICS = {"/panda/scene", "/tf", "/panda/ee_pose", "/panda/state", "/panda/metri
           "/panda/policy/info", "/panda/teleop/stats", "/log"}
 
 
-@contextmanager
-def sim_with_view(*extra: str):
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--foxglove", f"127.0.0.1:{port}",
-                             "--listen", f"tcp/127.0.0.1:{free_port()}", "--task", "reach", *extra],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+def _start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sim.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
     try:
-        yield port, proc
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@contextmanager
+def sim_with_view(*extra: str, own_process: bool = False):
+    """``sim run --foxglove``, or ``sim run`` and ``sim view`` following it over zenoh (``own_process``):
+    yields the view's port and the process that serves it."""
+    port, zport = free_port(), free_port()
+    view = ["--foxglove", f"127.0.0.1:{port}"]
+    robot = _start("run", "--listen", f"tcp/127.0.0.1:{zport}", "--task", "reach", *extra,
+                   *([] if own_process else view))
+    viewer = _start("view", "--connect", f"tcp/127.0.0.1:{zport}", "--task", "reach", *view) if own_process else None
+    try:
+        yield port, viewer or robot
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        for proc in (viewer, robot):
+            if proc is not None:
+                _stop(proc)
 
 
 async def _connect(port: int, proc) -> FoxgloveClient:
     for _ in range(200):
         if proc.poll() is not None:
-            raise AssertionError(f"sim run exited: {proc.stderr.read()[-2000:]}")
+            raise AssertionError(f"{' '.join(proc.args[2:4])} exited: {proc.stderr.read()[-2000:]}")
         try:
             return await FoxgloveClient.connect(f"ws://127.0.0.1:{port}")
         except OSError:
@@ -64,14 +78,22 @@ def _positions(client: FoxgloveClient, got) -> np.ndarray:
     return np.array(out)
 
 
-def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_twists():
+@pytest.mark.parametrize("own_process", [False, True], ids=["in the robot", "sim view"])
+def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_twists(own_process):
+    """The same view whether the robot's process serves it or ``sim view`` follows the robot over zenoh
+    from a process of its own — which then runs, every thread of it, in the idle class."""
     async def session(port, proc):
         c = await _connect(port, proc)
         assert set(c.server_info["capabilities"]) == {"clientPublish", "assets"}      # assets: the link meshes
         assert "json" in c.server_info["supportedEncodings"]
         await c.wait_for_channels(TOPICS)
         await c.subscribe()
-        before = await c.receive(1.5)
+        first, t_end = [], time.monotonic() + 90      # `sim view` is up before the robot it follows is
+        while not any(r.topic == "/panda/state" for r in first):
+            assert time.monotonic() < t_end and proc.poll() is None, "no /panda/state from the view"
+            first += await c.receive(0.2)
+        quiet = await c.receive(1.5)
+        before = first + quiet
         cmd = await c.advertise("/cmd_vel")
         moving = []
         t_end = time.monotonic() + 2.0
@@ -81,10 +103,13 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
         await c.publish(cmd, twist())                  # the panel's stop (button, or "stop on release")
         after = await c.receive(1.0)
         await c.close()
-        return c, before, moving, after
+        return c, before, quiet, moving, after
 
-    with sim_with_view() as (port, proc):
-        c, before, moving, after = asyncio.run(session(port, proc))
+    with sim_with_view(own_process=own_process) as (port, proc):
+        c, before, quiet, moving, after = asyncio.run(session(port, proc))
+        if own_process:
+            threads = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+            assert len(threads) > 3 and {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}, threads
     seen = {r.topic for r in before}
     assert TOPICS - {"/panda/policy/info", "/log"} <= seen, f"no messages on {TOPICS - seen}"
 
@@ -101,7 +126,7 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
     metrics = [c.decode(r) for r in before if r.topic == "/panda/metrics"][-1]
     assert metrics["distance"] > 0 and "lyapunov" not in metrics           # no policy: no V(x)
     # ≥ 30 Hz: states over the quiet second and a half
-    st = _positions(c, before)
+    st = _positions(c, quiet)
     rate = (len(st) - 1) / (st[-1, 0] - st[0, 0])
     assert rate >= 25, rate      # the view's 30 Hz on a loaded 2-core machine; the benchmark gives the figure
 

@@ -694,6 +694,23 @@ class LiveView:
         self.close()
 
 
+def watch_robot(session: Any, keys: Keys, endpoint: tuple[str, int], overlay: Overlay,
+                limits: VelocityLimits, stop: threading.Event) -> dict:
+    """The live view of a robot running in another process, following it over zenoh (``sim view``),
+    until ``stop`` is set; returns the view's counts. Teleoperation from Foxglove goes out on the
+    robot's command key as from the robot's own view (the robot bounds it either way)."""
+    if overlay.info is None:
+        overlay.info = policy_info_query(session, keys)
+    with LiveView(session, keys, FoxgloveSettings(host=endpoint[0], port=endpoint[1], limits=limits),
+                  overlay) as view:
+        view.follow()
+        # in slices, not one wait: a stop signal that lands on a thread started before the process blocked
+        # it (OpenBLAS's, at numpy's import) reaches Python's handler only when the main thread runs
+        while not stop.wait(0.2):
+            pass
+        return {**view.stats(), "dropped": view.drops.counts()}
+
+
 def greeting(robot: str) -> str:
     """The first /log line of the view: what it is and the layout that shows it."""
     return (f"lfd-panda live view of robot {robot}. Layout with every panel set up: {LAYOUT_FILE} "
