@@ -377,12 +377,14 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
     rows: list[np.ndarray] = []
     res: list[np.ndarray] = []
     err, eps = 0.0, 1e-6
-    eye = np.eye(d)
+    shifts = np.concatenate([np.zeros((1, d)), eps * np.eye(d), -eps * np.eye(d)])[:, None, :]   # 0, +εe_j, −εe_j
     for k in range(len(h)):
         hk = h[k][:, None]
-        k1, dphi, M = field._velocity(x, with_dW=True)
-        A = np.stack([(field._velocity(x + eps * eye[j]) - field._velocity(x - eps * eye[j])) / (2 * eps)
-                      for j in range(d)], axis=2)                   # ∂ż/∂x (n, d, d)
+        # ż at x and at x ± εe_j in one batch (the field's cost is mostly per call at a few dozen points)
+        v, dphi, M = field._velocity((x[None] + shifts).reshape(-1, d), with_dW=True)
+        v = v.reshape(2 * d + 1, n, d)
+        k1, dphi, M = v[0], dphi[:n], M[:n]
+        A = ((v[1:d + 1] - v[d + 1:]) / (2 * eps)).transpose(1, 2, 0)   # ∂ż/∂x (n, d, d), central differences
         B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
         S = S + h[k][:, None, None] * (A @ S + B)
         k2 = field._velocity(x + 0.5 * hk * k1)

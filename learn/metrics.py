@@ -108,13 +108,11 @@ def vrmse(velocity: VelocityFn, x: np.ndarray, t: np.ndarray) -> float:
 def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Classic DTW with Euclidean cost, one anti-diagonal at a time on a skewed layout
     (``S[i + j, i] = D[i, j]``) so that every step is a few contiguous slices."""
-    from scipy.spatial.distance import cdist   # scipy only when measuring: `import learn` stays light
-
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.ndim == 1:
         a, b = a[:, None], b[:, None]
     n, m = len(a), len(b)
-    cost = cdist(a, b)
+    cost = np.sqrt(sum(np.subtract.outer(a[:, k], b[:, k]) ** 2 for k in range(a.shape[1])))   # (n, m)
     S = np.full((n + m + 1, n + 1), np.inf)
     C = np.full((n + m + 1, n + 1), np.inf)
     ii, jj = np.meshgrid(np.arange(1, n + 1), np.arange(1, m + 1), indexing="ij")
