@@ -190,6 +190,8 @@ class _Sink:
                 self.episode(EpisodeEvent.decode(payload, key), self.last_t)
             elif self.cameras.sample(key, payload):
                 pass
+            elif key == k.state_sampled:
+                pass                    # a copy of every 20th state on k.state, recorded there
             else:
                 self.drops.drop("other keys", f"{key}: not one of {k.robot}'s recorded keys")
         except MessageError as e:

@@ -67,8 +67,8 @@ import zenoh
 
 from sim.bus.boundary import DropLog, Inbox, NameBook
 from sim.bus.limits import VelocityLimiter, VelocityLimits
-from sim.bus.messages import (MAX_PAYLOAD_BYTES, TELEOP_SOURCES, Keys, MessageError, PushRequest,
-                              VelocityCommand, WrenchStamped)
+from sim.bus.messages import (MAX_PAYLOAD_BYTES, SAMPLED_STATE_EVERY, TELEOP_SOURCES, Keys, MessageError,
+                              PushRequest, VelocityCommand, WrenchStamped)
 from sim.bus.transport import json_encoding
 from sim.faces import Face, FaceDied, FaceFactory
 from sim.pacer import HotLoopGil, Pacer
@@ -351,8 +351,9 @@ class RobotNode:
         """Tick until the duration or ``stop``; each face's ``on_tick(state, push_force)`` gets every state
         as it is published, with the push of the step that led to it (in this thread).
 
-        One tick: **publish** the state the last step left (encode, put, hand it to the faces), wait (for
-        the answer in lockstep; for the period's end, then briefly for the answer, in real time),
+        One tick: **publish** the state the last step left (encode, put, every ``SAMPLED_STATE_EVERY``-th
+        on ``state_sampled`` too, hand it to the faces), wait (for the answer in lockstep; for the period's
+        end, then briefly for the answer, in real time),
         **control** (take the queued commands, the robot's own limits, pushes, torques), **physics** (one
         step, one read of the arm: the next state and the next control's input). The thread CPU of the
         three stages is sampled (:class:`~sim.stagecpu.StageCpu`) and reported as ``tick_cpu_us``."""
@@ -360,6 +361,8 @@ class RobotNode:
         stop = stop or threading.Event()
         state_pub = self.session.declare_publisher(k.state, encoding=json_encoding("lfd.RobotState"),
                                                    express=True, congestion_control=zenoh.CongestionControl.DROP)
+        sampled_pub = self.session.declare_publisher(k.state_sampled, encoding=json_encoding("lfd.RobotState"),
+                                                     express=True, congestion_control=zenoh.CongestionControl.DROP)
         wrench_pub = self.session.declare_publisher(k.wrench_external,
                                                     encoding=json_encoding(WrenchStamped.SCHEMA_NAME))
         sub = self.session.declare_subscriber(k.cmd_ee_velocity, self._inbox)
@@ -393,6 +396,8 @@ class RobotNode:
                 payload = state.encode()
                 sent_wall = book.sent(seq, state.t)
                 state_pub.put(payload)
+                if seq % SAMPLED_STATE_EVERY == 0:
+                    sampled_pub.put(payload)
                 for face in faces:
                     face.on_tick(state, force)
                 cpu.mark(PUBLISH)
@@ -471,7 +476,7 @@ class RobotNode:
             self.stats["wall_s"] = time.perf_counter() - wall0
         finally:
             gil.exit()
-            for d in (token, push_sub, sub, wrench_pub, state_pub):
+            for d in (token, push_sub, sub, wrench_pub, sampled_pub, state_pub):
                 try:
                     d.undeclare()
                 except Exception:

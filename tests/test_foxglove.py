@@ -110,6 +110,9 @@ def test_a_third_party_client_sees_every_channel_and_drives_the_arm_with_teleop_
         if own_process:
             threads = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
             assert len(threads) > 3 and {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}, threads
+    if own_process:     # it followed the robot's 50 Hz states, not each of its 1 kHz ones
+        stats = json.loads(proc.stderr.read().strip().splitlines()[-1])
+        assert stats["following"] == [f"{ROBOT}/state/sampled", f"{ROBOT}/wrench/external"], stats
     seen = {r.topic for r in before}
     assert TOPICS - {"/panda/policy/info", "/log"} <= seen, f"no messages on {TOPICS - seen}"
 

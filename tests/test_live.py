@@ -79,6 +79,7 @@ def test_record_from_zenoh_a_running_robot(tmp_path):
     summary = result["s"]
     counts = validate_recording(out)                    # every message against its channel's schema
     assert summary.states > 800 and counts["/ltest/state"] == summary.states
+    assert "/ltest/state/sampled" not in counts and not summary.skipped.get("other keys"), summary   # copies
     for t in ("/ltest/joint_states", "/ltest/ee_pose", "/ltest/ee_twist"):
         assert counts[t] == summary.states              # derived for Foxglove's panels
     assert counts["/ltest/cmd/ee_velocity"] > 500 and counts["/ltest/wrench/external"] > 10

@@ -138,12 +138,15 @@ def test_a_teleop_stream_that_stalls_mid_press_is_told_once_per_press(tmp_path):
 def _lockstep_run(tmp_path, name, pushes):
     port, log = free_port(), tmp_path / f"{name}.npz"
     p = _sim(["--lockstep", "--duration", "0.6", "--pushes", str(pushes), "--start", "0.45,0.05,0.3"], port, log)
-    wrenches, alive = [], []
+    wrenches, alive, states, sampled = [], [], {}, []
     try:
         with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as s:
             lv = s.liveliness().declare_subscriber(KEYS.alive, lambda smp: alive.append(str(smp.kind)),
                                                    history=True)
             ws = s.declare_subscriber(KEYS.wrench_external, lambda smp: wrenches.append(smp.payload.to_bytes()))
+            ss = s.declare_subscriber(KEYS.state, lambda smp: states.setdefault(
+                RobotState.decode(smp.payload.to_bytes()).seq, smp.payload.to_bytes()))
+            sv = s.declare_subscriber(KEYS.state_sampled, lambda smp: sampled.append(smp.payload.to_bytes()))
             target = np.array([0.5, 0.0, 0.3])
             cmd = Commander(s, lambda st: 2.0 * (target - np.asarray(st.ee_position)))
             assert _wait_for(lambda: len(cmd.states) > 10)
@@ -151,15 +154,18 @@ def _lockstep_run(tmp_path, name, pushes):
             stats = _finish(p)
             cmd.close()
             _wait_for(lambda: len(alive) >= 2, 5.0)
-            ws.undeclare()
-            lv.undeclare()
+            for d in (ws, lv, ss, sv):
+                d.undeclare()
     finally:
         if p.poll() is None:
             p.kill()
+    # the sampled key: every 20th state, the very bytes sent on the state key
+    assert [RobotState.decode(b).seq for b in sampled] == list(range(0, 600, 20))
+    assert all(states[RobotState.decode(b).seq] == b for b in sampled)
     return stats, read_tick_log(log), [WrenchStamped.decode(w) for w in wrenches], alive, listening
 
 
-def test_lockstep_is_deterministic_publishes_pushes_liveliness_and_listens_on_loopback_only(tmp_path):
+def test_lockstep_is_deterministic_publishes_pushes_sampled_states_liveliness_and_listens_on_loopback_only(tmp_path):
     pushes = tmp_path / "one_push.json"
     pushes.write_text(json.dumps([{"t0": 0.1, "duration": 0.2, "force": [0.0, 20.0, 0.0], "label": "poke"}]))
     a_stats, a, a_wrench, alive, listening = _lockstep_run(tmp_path, "a", pushes)

@@ -42,6 +42,9 @@ class ForeignMessage(MessageError):
 
 
 # ---------------------------------------------------------------- keys and topics
+SAMPLED_STATE_EVERY = 20             # ticks between two states on ``Keys.state_sampled``
+
+
 @dataclass(frozen=True)
 class Keys:
     """zenoh key expressions of one robot; MCAP topics are the same with a leading '/'."""
@@ -51,6 +54,12 @@ class Keys:
     @property
     def state(self) -> str:
         return f"{self.robot}/state"
+
+    @property
+    def state_sampled(self) -> str:
+        """Every ``SAMPLED_STATE_EVERY``-th state (50 Hz at 1 kHz), the same bytes as on ``state``: for
+        viewers and dashboards, which then cost the robot a send per 20 ticks, not one per tick."""
+        return f"{self.robot}/state/sampled"
 
     @property
     def cmd_ee_velocity(self) -> str:

@@ -273,7 +273,7 @@ class LiveView:
         self._twist: tuple[float, np.ndarray, np.ndarray] | None = None
         self._commanded = 0.0          # m/s this face commands now (for the metrics)
         self._push_count = 0
-        self._followers: list = []
+        self._followers: dict[str, Any] = {}     # key -> subscriber (follow)
         self.ctx = foxglove.Context()
         k = keys
 
@@ -361,33 +361,48 @@ class LiveView:
         self._latest = (time.time_ns(), state, push)
 
     def follow(self) -> None:
-        """Feed the view from zenoh instead: ``<robot>/state`` and ``<robot>/wrench/external`` samples
-        are kept newest-only by the callback and decoded by the view thread at its rate."""
+        """Feed the view from zenoh instead: ``<robot>/state/sampled`` (50 Hz, enough for 30 Hz frames) and
+        ``<robot>/wrench/external`` samples are kept newest-only by the callback and decoded by the view
+        thread at its rate. ``<robot>/state`` (1 kHz) is followed too until the first sampled state comes:
+        a robot that publishes no sampled states is still shown, and ours is not sent every state."""
         newest: dict[str, Any] = {}
 
         def keep(sample) -> None:
             newest[str(sample.key_expr)] = (time.time_ns(), sample)
         self._newest = newest
-        self._followers = [self.session.declare_subscriber(self.keys.state, keep),
-                           self.session.declare_subscriber(self.keys.wrench_external, keep)]
+        self._followers = {key: self.session.declare_subscriber(key, keep)
+                           for key in (self.keys.state_sampled, self.keys.state, self.keys.wrench_external)}
 
     def _followed(self, last_push: np.ndarray) -> tuple[int, RobotState, np.ndarray] | None:
-        newest = self._newest
-        item = newest.pop(self.keys.state, None)
-        wrench = newest.pop(self.keys.wrench_external, None)
+        k, newest = self.keys, self._newest
+        sampled, every = newest.pop(k.state_sampled, None), newest.pop(k.state, None)
+        if sampled is not None and k.state in self._followers:
+            self._unfollow(k.state)          # the robot sends the view's rate: no need of every state
+        wrench = newest.pop(k.wrench_external, None)
         push = last_push
         if wrench is not None:
             try:
-                push = np.asarray(WrenchStamped.decode(wrench[1].payload.to_bytes(), self.keys.wrench_external).force)
+                push = np.asarray(WrenchStamped.decode(wrench[1].payload.to_bytes(), k.wrench_external).force)
             except MessageError as e:
                 self.drops.drop("malformed", str(e))
+        item = max((i for i in (sampled, every) if i is not None), key=lambda i: i[0], default=None)
         if item is None:
             return None
         try:
-            return item[0], RobotState.decode(item[1].payload.to_bytes(), self.keys.state), push
+            return item[0], RobotState.decode(item[1].payload.to_bytes(), str(item[1].key_expr)), push
         except MessageError as e:
             self.drops.drop("malformed", str(e))
             return None
+
+    def _unfollow(self, key: str) -> None:
+        try:
+            self._followers.pop(key).undeclare()
+        except Exception as e:           # a session closing under us: the view is stopping anyway
+            log.debug("undeclaring the subscriber of %s: %s", key, e)
+
+    def following(self) -> list[str]:
+        """The keys this view follows now (``follow``)."""
+        return sorted(self._followers)
 
     # ------------------------------------------------------------ view thread
     def _view_loop(self) -> None:
@@ -664,11 +679,8 @@ class LiveView:
             t.join(5)
         logging.getLogger().removeHandler(self._tap)
         self._cameras.close()
-        for sub in self._followers:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        for key in list(self._followers):
+            self._unfollow(key)
         try:
             self._cmd_pub.undeclare()
         except Exception:
@@ -708,7 +720,7 @@ def watch_robot(session: Any, keys: Keys, endpoint: tuple[str, int], overlay: Ov
         # it (OpenBLAS's, at numpy's import) reaches Python's handler only when the main thread runs
         while not stop.wait(0.2):
             pass
-        return {**view.stats(), "dropped": view.drops.counts()}
+        return {**view.stats(), "following": view.following(), "dropped": view.drops.counts()}
 
 
 def greeting(robot: str) -> str:
