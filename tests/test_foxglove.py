@@ -338,3 +338,40 @@ def test_episodes_twists_and_pushes_from_foxglove_are_recorded_with_their_source
     assert set(e0.meta.settings["sources"]) == {"foxglove/teleop"}
     pushes = e0.wrenches.of_source("push")
     assert pushes.t.size and np.abs(pushes.force[:, 1]).max() > 25         # the 30 N default push acted
+
+
+def test_a_followed_robot_without_sampled_states_is_shown_from_every_state_and_ours_only_from_sampled_ones():
+    """``LiveView.follow`` (``sim view``) takes ``<robot>/state`` until a state comes on
+    ``<robot>/state/sampled``, then only the sampled ones: a third-party robot is still drawn."""
+    from sim.bus.messages import Keys
+    from sim.bus.transport import ZenohOptions, open_session
+    from sim.faces.foxglove import FoxgloveSettings, LiveView
+    from sim.world.panda import KinematicTwin
+
+    twin = KinematicTwin()
+    states = [twin.panda.state(seq, t=1e-3 * seq).encode() for seq in range(400)]
+    twin.close()
+    keys, port = Keys("follow"), free_port()
+
+    def feed(pub, payloads, until) -> bool:
+        for payload in payloads:
+            pub.put(payload)
+            time.sleep(0.01)
+            if until():
+                return True
+        return False
+
+    with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"], connect=[])) as a, \
+            open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as b, \
+            LiveView(a, keys, FoxgloveSettings(host="127.0.0.1", port=free_port())) as view:
+        view.follow()
+        assert view.following() == sorted([keys.state, keys.state_sampled, keys.wrench_external])
+        every, sampled = b.declare_publisher(keys.state), b.declare_publisher(keys.state_sampled)
+        assert feed(every, states[:200], lambda: view.frames >= 5), "no frame from a robot without sampled states"
+        assert keys.state in view.following()                     # nothing sampled yet: it keeps following
+        assert feed(sampled, states[200:], lambda: keys.state not in view.following()), view.following()
+        assert view.following() == sorted([keys.state_sampled, keys.wrench_external])
+        frames = view.frames
+        assert feed(sampled, states[300:], lambda: view.frames > frames + 3), "no frame from sampled states"
+        every.undeclare()
+        sampled.undeclare()
