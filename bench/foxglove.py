@@ -37,7 +37,7 @@ from bench.foxglove_client import FoxgloveClient
 class Settings:
     duration: float = 20.0      # s of robot time per part
     warmup: float = 2.0         # s excluded at the start (client subscribing, caches)
-    pairs: int = 2
+    pairs: int = 5               # rounds: the no-view baseline moves by several points from run to run here
 
 
 NONE, IN_ROBOT, OWN_PROCESS = "none", "in the robot", "sim view"
