@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _view(args: argparse.Namespace, stop: threading.Event) -> int:
-    """``sim view``: the whole process in the idle class (before zenoh's threads start, so they are too).
-    Beside a 1 kHz loop on two cores the view then costs no late ticks; in the robot's process it
+    """``sim view``: the whole process in the idle class (before zenoh's threads start, so they are too),
+    so any waking thread of the robot or the policy preempts it at once; in the robot's process a view
     cannot give way like this (its thread would hold the GIL the tick needs: ``sim.process``)."""
     logging.basicConfig(level=logging.INFO, format="sim view: %(levelname)s: %(message)s", stream=sys.stderr)
     from sim.bus.messages import Keys
