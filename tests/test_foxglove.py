@@ -341,37 +341,47 @@ def test_episodes_twists_and_pushes_from_foxglove_are_recorded_with_their_source
 
 
 def test_a_followed_robot_without_sampled_states_is_shown_from_every_state_and_ours_only_from_sampled_ones():
-    """``LiveView.follow`` (``sim view``) takes ``<robot>/state`` until a state comes on
-    ``<robot>/state/sampled``, then only the sampled ones: a third-party robot is still drawn."""
+    """``LiveView.follow`` (``sim view``) takes ``<robot>/state`` until a well-formed state comes on
+    ``<robot>/state/sampled``, then only the sampled ones: a third-party robot is still drawn, and garbage
+    on the sampled key is counted, not followed."""
+    from contextlib import closing
+    from itertools import count
+
     from sim.bus.messages import Keys
     from sim.bus.transport import ZenohOptions, open_session
     from sim.faces.foxglove import FoxgloveSettings, LiveView
     from sim.world.panda import KinematicTwin
 
-    twin = KinematicTwin()
-    states = [twin.panda.state(seq, t=1e-3 * seq).encode() for seq in range(400)]
-    twin.close()
-    keys, port = Keys("follow"), free_port()
+    keys, port, seqs = Keys("follow"), free_port(), count()
 
-    def feed(pub, payloads, until) -> bool:
-        for payload in payloads:
-            pub.put(payload)
+    def feed(pub, until, seconds: float = 30.0) -> bool:
+        """States with fresh seqs every 10 ms until ``until()`` (a busy machine slows the view's frames)."""
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            seq = next(seqs)
+            pub.put(twin.panda.state(seq, t=1e-3 * seq).encode())
             time.sleep(0.01)
             if until():
                 return True
         return False
 
-    with open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"], connect=[])) as a, \
+    with closing(KinematicTwin()) as twin, \
+            open_session(ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"], connect=[])) as a, \
             open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as b, \
             LiveView(a, keys, FoxgloveSettings(host="127.0.0.1", port=free_port())) as view:
         view.follow()
         assert view.following() == sorted([keys.state, keys.state_sampled, keys.wrench_external])
         every, sampled = b.declare_publisher(keys.state), b.declare_publisher(keys.state_sampled)
-        assert feed(every, states[:200], lambda: view.frames >= 5), "no frame from a robot without sampled states"
+        assert feed(every, lambda: view.frames >= 5), "no frame from a robot without sampled states"
         assert keys.state in view.following()                     # nothing sampled yet: it keeps following
-        assert feed(sampled, states[200:], lambda: keys.state not in view.following()), view.following()
+        for garbage in (b"{not json", b'{"seq": NaN}', b"\xff" * 100):
+            sampled.put(garbage)
+            frames = view.frames
+            assert feed(every, lambda: view.frames > frames + 1)   # still drawn from every state
+        assert view.drops.counts().get("malformed", 0) >= 3 and keys.state in view.following()
+        assert feed(sampled, lambda: keys.state not in view.following()), view.following()
         assert view.following() == sorted([keys.state_sampled, keys.wrench_external])
         frames = view.frames
-        assert feed(sampled, states[300:], lambda: view.frames > frames + 3), "no frame from sampled states"
+        assert feed(sampled, lambda: view.frames > frames + 3), "no frame from sampled states"
         every.undeclare()
         sampled.undeclare()

@@ -363,7 +363,7 @@ class LiveView:
     def follow(self) -> None:
         """Feed the view from zenoh instead: ``<robot>/state/sampled`` (50 Hz, enough for 30 Hz frames) and
         ``<robot>/wrench/external`` samples are kept newest-only by the callback and decoded by the view
-        thread at its rate. ``<robot>/state`` (1 kHz) is followed too until the first sampled state comes:
+        thread at its rate. ``<robot>/state`` (1 kHz) is followed too until a well-formed sampled state comes:
         a robot that publishes no sampled states is still shown, and ours is not sent every state."""
         newest: dict[str, Any] = {}
 
@@ -374,10 +374,9 @@ class LiveView:
                            for key in (self.keys.state_sampled, self.keys.state, self.keys.wrench_external)}
 
     def _followed(self, last_push: np.ndarray) -> tuple[int, RobotState, np.ndarray] | None:
+        """The newest push and state (a sampled one first: it is never more than 20 ms older), or None."""
         k, newest = self.keys, self._newest
         sampled, every = newest.pop(k.state_sampled, None), newest.pop(k.state, None)
-        if sampled is not None and k.state in self._followers:
-            self._unfollow(k.state)          # the robot sends the view's rate: no need of every state
         wrench = newest.pop(k.wrench_external, None)
         push = last_push
         if wrench is not None:
@@ -385,14 +384,18 @@ class LiveView:
                 push = np.asarray(WrenchStamped.decode(wrench[1].payload.to_bytes(), k.wrench_external).force)
             except MessageError as e:
                 self.drops.drop("malformed", str(e))
-        item = max((i for i in (sampled, every) if i is not None), key=lambda i: i[0], default=None)
-        if item is None:
-            return None
-        try:
-            return item[0], RobotState.decode(item[1].payload.to_bytes(), str(item[1].key_expr)), push
-        except MessageError as e:
-            self.drops.drop("malformed", str(e))
-            return None
+        for item in (sampled, every):
+            if item is None:
+                continue
+            try:
+                state = RobotState.decode(item[1].payload.to_bytes(), str(item[1].key_expr))
+            except MessageError as e:
+                self.drops.drop("malformed", str(e))
+                continue
+            if item is sampled and k.state in self._followers:
+                self._unfollow(k.state)      # the robot sends the view's rate: no need of every state
+            return item[0], state, push
+        return None
 
     def _unfollow(self, key: str) -> None:
         try:
