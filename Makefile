@@ -50,7 +50,7 @@ system-demo:
 system-test:
 	$(call system_packages,$(TEST_TOOLS))
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py learn/discrete_point.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "torch==2.13.0"
 	$(PY) -m pip install --quiet -e ".[test]"

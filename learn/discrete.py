@@ -50,9 +50,16 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from operator import mul
+from typing import Sequence
 
 import numpy as np
 
+try:
+    from learn._discrete_point import PointQuery     # built from learn/discrete_point.c by `pip install`
+except ImportError:                                  # no C compiler where it was installed: the numpy path
+    PointQuery = None
+
+COMPILED_QUERY = PointQuery is not None   # whether velocity_point runs compiled
 _TINY = float(np.finfo(np.float64).tiny)
 
 
@@ -161,10 +168,20 @@ class DiscreteField:
         Q = np.zeros((1 + d, 2 * F))
         Q[0, :F], Q[1:, F:] = self._a, self._aOm.T
         self._Q = Q.T.copy()
+        self.compiled = PointQuery is not None and d <= 64   # whether velocity_point runs compiled (C arrays: d ≤ 64)
+        self._point = self.velocity_point_numpy
+        if self.compiled:
+            self._point = PointQuery(d, D, F, self._P.tobytes(), self._Wsum.tobytes(), self._Q.tobytes(),
+                                     np.asarray(self._ft0).tobytes(),
+                                     (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R))
 
     @classmethod
     def from_arrays(cls, config: dict, arrays: dict[str, np.ndarray]) -> "DiscreteField":
         return cls(DiscreteConfig.from_dict(dict(config)), arrays)
+
+    def __reduce__(self):
+        """Pickled (the figure's process) as its config and arrays; the compiled query is rebuilt from them."""
+        return DiscreteField.from_arrays, (self.config, self.arrays)
 
     # -- pieces, batched (N, d)
     def _units(self, z: np.ndarray) -> np.ndarray:
@@ -213,14 +230,20 @@ class DiscreteField:
         M = np.eye(self.dim)[None] - (dn / gg)[:, None, None] * gV[:, :, None] * gV[:, None, :]
         return zdot, phi - self._phi0, M
 
-    def velocity_one(self, z: np.ndarray) -> np.ndarray:
-        """``_velocity`` for one point (d,): the unit layers in three numpy products (see ``__init__``), the
-        d-vectors in plain floats (a numpy call on a 3-vector costs more than its arithmetic) — ≤ 20 µs a call."""
+    def velocity_point(self, z: Sequence[float]) -> tuple[float, ...]:
+        """``_velocity`` for one point given and returned as plain floats: the serving path. It runs compiled
+        (``learn/discrete_point.c``, the same arithmetic on the same matrices) where that extension was built
+        (:data:`COMPILED_QUERY`), else :meth:`velocity_point_numpy`."""
+        return self._point(z)
+
+    def velocity_point_numpy(self, z: Sequence[float]) -> tuple[float, ...]:
+        """:meth:`velocity_point` in numpy: the unit layers in three products (see ``__init__``), the d-vectors in
+        plain floats (a numpy call on a 3-vector costs more than its arithmetic)."""
         c, D = self.cfg, self._D
-        zl = z.tolist()
+        zl = [float(x) for x in z]
         r = math.hypot(*zl)
         if r == 0.0:
-            return np.zeros(self.dim)
+            return (0.0,) * self.dim
         rr = r * r
         m = self._P @ np.array([*zl, rr, 1.0, *(x / r for x in zl)])
         phi = np.exp(m[:D])                                  # e ≤ 0 up to round-off
@@ -241,7 +264,11 @@ class DiscreteField:
         n = (1.0 + c.gamma) * tau * (x + math.log1p(math.exp(-x)) if x > 0 else math.log1p(math.exp(x)))
         beta = 2.0 * c.kappa * k * rr * (1.0 / (1.0 + rr / c.rho ** 2) + c.eta * sat / (1.0 + sum_phi / c.n0))
         scale = (n + beta) / gg
-        return np.array([f - scale * g for f, g in zip(ft, grad)])
+        return tuple(f - scale * g for f, g in zip(ft, grad))
+
+    def velocity_one(self, z: np.ndarray) -> np.ndarray:
+        """``_velocity`` for one point (d,) as an array."""
+        return np.array(self._point(z.tolist()))
 
     def _check(self, z: np.ndarray) -> np.ndarray:
         z = np.asarray(z, dtype=np.float64)

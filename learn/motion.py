@@ -12,6 +12,7 @@ Field protocol (implemented by ``learn.discrete`` and ``learn.periodic``)::
     field.lyapunov(z)  (N, k)->(N,)
     field.lyapunov_grad(z)  (N, k)->(N, k)   row gradient dV/dz (for `learn check`: V-dot, grad V . z)
     field.velocity_one(z)  (k,)->(k,)  optional: the same as velocity for one point, faster
+    field.velocity_point(z)  k floats -> tuple of k floats   optional: one point without numpy arrays
     field.config  -> dict          JSON-serialisable architecture / constants
     field.arrays  -> dict[str, np.ndarray]   weights
     FieldClass.from_arrays(config, arrays)
@@ -20,7 +21,8 @@ Field protocol (implemented by ``learn.discrete`` and ``learn.periodic``)::
 from __future__ import annotations
 
 from dataclasses import dataclass, field as dc_field
-from typing import Any, Protocol
+from functools import cached_property
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -98,6 +100,32 @@ class LearnedMotion:
         if self.frame is not None:
             v = self.frame.velocity_to_world(x2, v)
         return v[0] if single else v
+
+    def velocity_point(self, x: Sequence[float]) -> tuple[float, ...]:
+        """:meth:`velocity` at one point, given and returned as plain floats: the policy's 1 kHz path. No numpy
+        array is made when the field has a ``velocity_point`` (the discrete field's runs compiled); otherwise
+        it is :meth:`velocity` on an array."""
+        point = getattr(self.field, "velocity_point", None)
+        if point is None or len(x) != self.dim:            # a wrong dimension: velocity's error names it
+            return tuple(self.velocity(np.asarray(x, dtype=np.float64)).tolist())
+        s, c, frame = self._as_floats
+        if frame is None:
+            return tuple(s * v for v in point([(xi - ci) / s for xi, ci in zip(x, c)]))
+        origin, axes, gain = frame                           # axes: rows are world coordinates, (D_world, k)
+        rel = [xi - oi for xi, oi in zip(x, origin)]
+        zt = [sum(a[j] * r for a, r in zip(axes, rel)) for j in range(len(c))]           # axesᵀ (x − o)
+        v = point([(zj - cj) / s for zj, cj in zip(zt, c)])
+        # TaskFrame.velocity_to_world: axes · v_task − gain · (x − o off the task subspace)
+        return tuple(s * sum(aj * vj for aj, vj in zip(a, v)) - gain * (r - sum(aj * zj for aj, zj in zip(a, zt)))
+                     for a, r in zip(axes, rel))
+
+    @cached_property
+    def _as_floats(self) -> tuple[float, list[float], tuple[list[float], list[list[float]], float] | None]:
+        """scale, target_task and the frame as Python floats, for :meth:`velocity_point` (a model is not changed
+        after it is made: a swap makes a new one)."""
+        f = self.frame
+        return (float(self.scale), np.asarray(self.target_task, np.float64).tolist(),
+                None if f is None else (f.origin.tolist(), f.axes.tolist(), float(f.normal_gain)))
 
     def lyapunov(self, x: np.ndarray) -> np.ndarray:
         x2, single = self._batch(x)

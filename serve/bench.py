@@ -256,14 +256,16 @@ def bench_model(tmp: Path) -> tuple[Path, np.ndarray]:
 
 
 def _velocity_cost_us(model_path: Path) -> float:
+    """Thread CPU of the policy's model call (``velocity_point``) in a tight loop: the query without the 1 kHz
+    loop's cold start."""
     from learn import load_model
 
     m = load_model(model_path)
-    x = np.asarray(m.target) + 0.05
-    m.velocity(x)
+    x = tuple((np.asarray(m.target) + 0.05).tolist())
+    m.velocity_point(x)
     t0 = time.thread_time()
     for _ in range(2000):
-        m.velocity(x)
+        m.velocity_point(x)
     return (time.thread_time() - t0) / 2000 * 1e6
 
 
@@ -579,7 +581,7 @@ def markdown(r: dict) -> str:
     for name, l_ in loops:
         lines.append(f"| {name} | {_stages(l_['tick_cpu_us'], tick_stages)} | "
                      f"{_stages(l_['policy_stage_cpu_us'], policy_stages)} | {l_['policy_internal_us']['p50']:.0f} µs |")
-    lines += ["", f"Model velocity alone: {r['model_velocity_us']:.0f} µs (thread CPU, tight loop).", ""]
+    lines += ["", f"Model query alone (velocity_point): {r['model_velocity_us']:.0f} µs (thread CPU, tight loop).", ""]
     if "ros2" in r:
         fc = r["ros2"]["faces"]
         pct = lambda v: ", ".join(f"{100 * x:.2f}" for x in v)  # noqa: E731

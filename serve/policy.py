@@ -66,7 +66,7 @@ log = logging.getLogger("serve.policy")
 LATENCY_WINDOW = 4096   # samples kept for the latency percentiles
 POLICY_STAGES = ("decode", "model", "encode", "put")    # the hot path's stages, thread CPU in info (µs)
 DECODE, MODEL, ENCODE, PUT = range(4)
-_ZERO3 = np.zeros(3)
+_ZERO3 = (0.0, 0.0, 0.0)
 RATE_WINDOW = 1.0       # s over which the state rate is measured
 REFUSALS_KEPT = 5       # latest model refusals shown in info
 
@@ -98,6 +98,8 @@ def model_summary(model: Any, path: Path | None) -> dict:
         "path": str(path) if path else None,
         "kind": getattr(model, "kind", None),
         "target_world": [float(x) for x in np.asarray(model.target).reshape(-1)],
+        # whether the 1 kHz query runs compiled (learn/discrete_point.c) or in numpy (built without a C compiler)
+        "compiled_query": bool(getattr(getattr(model, "field", None), "compiled", False)),
         "metadata": json.loads(json.dumps(meta, default=str)),
     }
 
@@ -208,6 +210,9 @@ class PolicyNode:
         self._states_name = io.get("states")
         log.info("policy up: %s (%s) on %s -> %s", self._model_path, getattr(self._model, "kind", "?"),
                  io.get("states"), io.get("commands"))
+        if getattr(self._model, "kind", None) == "discrete" and not model_summary(self._model, None)["compiled_query"]:
+            log.warning("the compiled query (learn/discrete_point.c) is not built: the model runs in numpy, "
+                        "~3x slower per state; reinstall with a C compiler (pip install -e .)")
         return self
 
     def stop(self) -> None:
@@ -308,13 +313,11 @@ class PolicyNode:
         """Model, limits, encode, put: the stages of :data:`POLICY_STAGES` (decode is the caller's)."""
         cpu = self._cpu
         model = self._model   # one read: a swap in between changes the next tick, not this one
-        v_des = model.velocity(np.array(state.position))
-        if getattr(v_des, "shape", None) != (3,) or not math.isfinite(float(v_des.sum())):
-            v_des = np.asarray(v_des, dtype=np.float64).reshape(-1)
-            if v_des.shape != (3,) or not np.all(np.isfinite(v_des)):
-                self.drops.drop("nonfinite", f"model gave a non-finite velocity at {state.position}: "
-                                             "commanding zero")
-                v_des = _ZERO3
+        v_des = model.velocity_point(state.position)
+        if len(v_des) != 3 or not math.isfinite(sum(v_des)):   # a sum of finite floats can overflow: zero, safe
+            self.drops.drop("nonfinite", f"model gave a non-finite or misshaped velocity at {state.position}: "
+                                         "commanding zero")
+            v_des = _ZERO3
         v = self._limiter.bound(v_des, state.t)
         cpu.mark(MODEL)
         face = self.face

@@ -319,11 +319,11 @@ class _Exploding:
         self.model, self.left = model, times
         self.kind, self.target, self.metadata, self.dim = model.kind, model.target, model.metadata, model.dim
 
-    def velocity(self, x):
+    def velocity_point(self, x):
         if self.left > 0:
             self.left -= 1
             raise RuntimeError("boom")
-        return self.model.velocity(x)
+        return self.model.velocity_point(x)
 
 
 def test_a_dying_control_loop_is_restarted_then_stops_the_node_loudly(loop, caplog):
@@ -345,6 +345,36 @@ def test_a_dying_control_loop_is_restarted_then_stops_the_node_loudly(loop, capl
         time.sleep(0.01)
     assert node.stopped.is_set() and "policy-control died" in node.fatal
     assert not node.info()["control"]["alive"]
+
+
+class _Answering:
+    """A served model that answers every point with ``velocity``: what a model gone wrong far out looks like."""
+
+    def __init__(self, model, velocity):
+        self.velocity = velocity
+        self.kind, self.target, self.metadata, self.dim = model.kind, model.target, model.metadata, model.dim
+
+    def velocity_point(self, x):
+        return self.velocity
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 0.0, 0.0), (1e308, 1e308, 0.0), (0.1, 0.2), (float("inf"),) * 3],
+                         ids=["nan", "sum-overflows", "two-numbers", "inf"])
+def test_a_non_finite_or_misshaped_model_velocity_is_answered_with_zero(loop, bad):
+    node, robot, _ = loop
+    good, far = node.model, TARGET + np.array([0.3, 0.2, -0.1])
+    for seq in range(1, 80):                                      # up to the speed bound (0.2 m/s at 4 m/s²)
+        moving = np.asarray(robot.ask(_state(seq, far)).linear)
+    before = node.info()["dropped"]["nonfinite"]
+    node._model = _Answering(good, bad)
+    c = np.asarray(robot.ask(_state(80, far)).linear)
+    # the desired velocity is zero: the command slows down by one state's worth of the acceleration bound
+    assert np.all(np.isfinite(c)) and np.linalg.norm(moving) == pytest.approx(0.2)
+    assert np.linalg.norm(moving - c) == pytest.approx(4.0 * 1e-3) and np.dot(c, moving) > 0
+    assert node.info()["dropped"]["nonfinite"] == before + 1
+    node._model = good
+    assert np.linalg.norm(robot.ask(_state(81, far)).linear) > np.linalg.norm(c)      # served again
+    assert node.info()["control"] == {"alive": True, "restarts": 0, "fatal": None}
 
 
 def test_hostile_model_puts_are_refused_and_the_old_model_keeps_serving(loop, model_file, tmp_path, caplog):

@@ -1,0 +1,241 @@
+/* The discrete field's velocity at one point, compiled: learn._discrete_point.PointQuery.
+ *
+ * The same arithmetic as DiscreteField.velocity_point in learn/discrete.py (its docstring has the equations),
+ * on the same three matrices that __init__ builds there, so the two agree to round-off (tests/test_discrete_point.py):
+ *
+ *     [e; arg; arg - pi/2] = P [z, r^2, 1, u]        (D + 2F rows)   e_j = -|z - c_j|^2 / 2 s_j^2, arg = Om u + b
+ *     phi = exp(e),  [W^T phi; sum phi] = [W 1]^T phi
+ *     [a^T cos(arg); -grad_u a] = Q^T cos([arg; arg - pi/2])
+ *
+ * followed by the proposal f~ = W^T (phi - phi(0)) - k S(r) z, the gradient of V = (G(u) + delta) r^2 and the
+ * projection z' = f~ - (n(s) + beta) grad V / |grad V|^2. Why in C: at 1 kHz a query runs on a CPU that has just
+ * woken up, where each numpy call costs ~10 us before any arithmetic; here the whole query is one call.
+ *
+ * IEEE arithmetic throughout (no -ffast-math): a NaN or infinite input gives a non-finite output, which the callers
+ * check, exactly as the numpy path does. The object is immutable: the matrices are copied in at construction.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <float.h>
+#include <math.h>
+#include <stddef.h>
+#include <string.h>
+
+enum { C_K, C_DELTA, C_TAU, C_GAMMA, C_KAPPA, C_RHO, C_ETA, C_N0, C_R, N_CONSTANTS };
+
+typedef struct {
+    PyObject_HEAD
+    Py_ssize_t d, D, F;   /* dimension, RBF units, cosine features */
+    double *P;            /* (D + 2F) x (2d + 2), row-major */
+    double *Wsum;         /* D x (d + 1): [W 1] */
+    double *Q;            /* 2F x (1 + d) */
+    double *ft0;          /* d: W^T phi(0) */
+    double c[N_CONSTANTS];
+    vectorcallfunc vectorcall;
+} PointQuery;
+
+static double softplus(double x) { return x > 0 ? x + log1p(exp(-x)) : log1p(exp(x)); }
+
+/* A float64 buffer of exactly n doubles, copied into a new allocation; NULL with an exception set otherwise. */
+static double *copy_doubles(PyObject *obj, Py_ssize_t n, const char *name) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(obj, &view, PyBUF_SIMPLE) < 0) return NULL;
+    double *out = NULL;
+    if (view.len != n * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "PointQuery: %s has %zd bytes, expected %zd doubles", name, view.len, n);
+    } else if ((out = PyMem_Malloc(n * sizeof(double))) == NULL) {
+        PyErr_NoMemory();
+    } else {
+        memcpy(out, view.buf, n * sizeof(double));
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
+static void PointQuery_dealloc(PointQuery *self) {
+    PyMem_Free(self->P);
+    PyMem_Free(self->Wsum);
+    PyMem_Free(self->Q);
+    PyMem_Free(self->ft0);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"d", "D", "F", "P", "Wsum", "Q", "ft0", "constants", NULL};
+    Py_ssize_t d, D, F;
+    PyObject *P, *Wsum, *Q, *ft0, *constants;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "nnnOOOOO", kwlist, &d, &D, &F, &P, &Wsum, &Q, &ft0, &constants))
+        return -1;
+    if (d < 1 || d > 64 || D < 1 || F < 1 || D > 1000000 || F > 1000000) {
+        PyErr_Format(PyExc_ValueError, "PointQuery: sizes out of range (d=%zd, D=%zd, F=%zd)", d, D, F);
+        return -1;
+    }
+    if (self->P != NULL || self->Wsum != NULL || self->Q != NULL || self->ft0 != NULL) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery is immutable: initialised once");
+        return -1;
+    }
+    PyObject *seq = PySequence_Fast(constants, "PointQuery: constants must be a sequence of floats");
+    if (seq == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != N_CONSTANTS) {
+        PyErr_Format(PyExc_ValueError, "PointQuery: %d constants expected (k, delta, tau, gamma, kappa, rho, eta, n0, R)",
+                     N_CONSTANTS);
+        Py_DECREF(seq);
+        return -1;
+    }
+    for (int i = 0; i < N_CONSTANTS; i++) {
+        self->c[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (self->c[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    self->d = d, self->D = D, self->F = F;
+    if (!(self->P = copy_doubles(P, (D + 2 * F) * (2 * d + 2), "P")) ||
+        !(self->Wsum = copy_doubles(Wsum, D * (d + 1), "Wsum")) ||
+        !(self->Q = copy_doubles(Q, 2 * F * (1 + d), "Q")) ||
+        !(self->ft0 = copy_doubles(ft0, d, "ft0")))
+        return -1;
+    return 0;
+}
+
+/* query(z) -> tuple of d floats: z' at the normalised point z (a sequence of d numbers). */
+static PyObject *PointQuery_call(PointQuery *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 1) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery.__call__ takes one point");
+        return NULL;
+    }
+    if (self->ft0 == NULL) {                            /* allocated last: set only by a complete __init__ */
+        PyErr_SetString(PyExc_TypeError, "PointQuery was not initialised");
+        return NULL;
+    }
+    const Py_ssize_t d = self->d, D = self->D, F = self->F, ncol = 2 * d + 2;
+    const double *c = self->c;
+    double z[64], ft[64], gu[64], grad[64];   /* d <= 64: checked at construction */
+    PyObject *seq = PySequence_Fast(args[0], "PointQuery: a point is a sequence of numbers");
+    if (seq == NULL) return NULL;
+    if (PySequence_Fast_GET_SIZE(seq) != d) {
+        PyErr_Format(PyExc_ValueError, "PointQuery: expected a point of %zd numbers, got %zd", d,
+                     PySequence_Fast_GET_SIZE(seq));
+        Py_DECREF(seq);
+        return NULL;
+    }
+    double rr = 0.0;
+    for (Py_ssize_t i = 0; i < d; i++) {
+        z[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (z[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return NULL;
+        }
+        rr += z[i] * z[i];
+    }
+    Py_DECREF(seq);
+    const double r = sqrt(rr);
+    PyObject *out = PyTuple_New(d);
+    if (out == NULL) return NULL;
+    if (r == 0.0) {                                     /* the target: z' = 0 (hole 1) */
+        for (Py_ssize_t i = 0; i < d; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(0.0));
+        return out;
+    }
+    double vec[2 * 64 + 2];                             /* [z, r^2, 1, u] */
+    for (Py_ssize_t i = 0; i < d; i++) vec[i] = z[i], vec[d + 2 + i] = z[i] / r;
+    vec[d] = rr, vec[d + 1] = 1.0;
+    double sum_phi = 0.0, pre = 0.0;
+    for (Py_ssize_t i = 0; i < d; i++) ft[i] = 0.0, gu[i] = 0.0;
+    for (Py_ssize_t j = 0; j < D + 2 * F; j++) {        /* one row of P at a time: no scratch */
+        const double *row = self->P + j * ncol;
+        double e = 0.0;
+        for (Py_ssize_t k = 0; k < ncol; k++) e += row[k] * vec[k];
+        if (j < D) {                                    /* [W 1]^T phi */
+            const double phi = exp(e), *w = self->Wsum + j * (d + 1);
+            for (Py_ssize_t i = 0; i < d; i++) ft[i] += phi * w[i];
+            sum_phi += phi * w[d];
+        } else {                                        /* Q^T cos([arg; arg - pi/2]) */
+            const double ck = cos(e), *q = self->Q + (j - D) * (1 + d);
+            pre += ck * q[0];
+            for (Py_ssize_t i = 0; i < d; i++) gu[i] += ck * q[1 + i];
+        }
+    }
+    double gu_u = 0.0;
+    for (Py_ssize_t i = 0; i < d; i++) gu_u += gu[i] * z[i];
+    gu_u /= rr;
+    const double kV = softplus(pre) + c[C_DELTA];                     /* G + delta */
+    const double sg = pre > -700 ? r / (1.0 + exp(-pre)) : 0.0;       /* r sigmoid(pre) */
+    const double sat = 1.0 / sqrt(1.0 + rr / (c[C_R] * c[C_R]));
+    const double lin = c[C_K] * sat;
+    double gg = DBL_MIN, s = 0.0, ff = 0.0;
+    for (Py_ssize_t i = 0; i < d; i++) {
+        grad[i] = 2.0 * kV * z[i] - sg * (gu[i] - gu_u * z[i]);
+        ft[i] = ft[i] - self->ft0[i] - lin * z[i];
+        gg += grad[i] * grad[i];
+        s += grad[i] * ft[i];
+        ff += ft[i] * ft[i];
+    }
+    const double tau = c[C_TAU] * sqrt(gg) * sqrt(ff) + DBL_MIN;
+    const double n = (1.0 + c[C_GAMMA]) * tau * softplus(s / tau);
+    const double beta = 2.0 * c[C_KAPPA] * kV * rr *
+                        (1.0 / (1.0 + rr / (c[C_RHO] * c[C_RHO])) + c[C_ETA] * sat / (1.0 + sum_phi / c[C_N0]));
+    const double scale = (n + beta) / gg;
+    for (Py_ssize_t i = 0; i < d; i++) {
+        PyObject *v = PyFloat_FromDouble(ft[i] - scale * grad[i]);
+        if (v == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, i, v);
+    }
+    return out;
+}
+
+static PyObject *PointQuery_vectorcall(PyObject *self, PyObject *const *args, size_t nargsf, PyObject *kwnames) {
+    if (kwnames != NULL && PyTuple_GET_SIZE(kwnames) > 0) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery.__call__ takes no keyword arguments");
+        return NULL;
+    }
+    return PointQuery_call((PointQuery *)self, args, PyVectorcall_NARGS(nargsf));
+}
+
+static PyObject *PointQuery_tp_call(PyObject *self, PyObject *args, PyObject *kwds) {
+    if (kwds != NULL && PyDict_GET_SIZE(kwds) > 0) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery.__call__ takes no keyword arguments");
+        return NULL;
+    }
+    return PointQuery_call((PointQuery *)self, &PyTuple_GET_ITEM(args, 0), PyTuple_GET_SIZE(args));
+}
+
+static int PointQuery_init_vc(PyObject *self, PyObject *args, PyObject *kwds) {
+    ((PointQuery *)self)->vectorcall = PointQuery_vectorcall;
+    return PointQuery_init((PointQuery *)self, args, kwds);
+}
+
+static PyTypeObject PointQueryType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "learn._discrete_point.PointQuery",
+    .tp_doc = PyDoc_STR("PointQuery(d, D, F, P, Wsum, Q, ft0, constants): the discrete field's velocity at one "
+                        "normalised point; query(z) -> tuple of d floats. Built by learn.discrete.DiscreteField."),
+    .tp_basicsize = sizeof(PointQuery),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_VECTORCALL,
+    .tp_vectorcall_offset = offsetof(PointQuery, vectorcall),
+    .tp_new = PyType_GenericNew,
+    .tp_init = PointQuery_init_vc,
+    .tp_dealloc = (destructor)PointQuery_dealloc,
+    .tp_call = PointQuery_tp_call,
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "learn._discrete_point",
+    "The discrete field's one-point velocity, compiled (see learn/discrete_point.c).", -1, NULL,
+};
+
+PyMODINIT_FUNC PyInit__discrete_point(void) {
+    if (PyType_Ready(&PointQueryType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    Py_INCREF(&PointQueryType);
+    if (PyModule_AddObject(m, "PointQuery", (PyObject *)&PointQueryType) < 0) {
+        Py_DECREF(&PointQueryType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
