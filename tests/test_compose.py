@@ -71,3 +71,5 @@ def test_dockerfile_installs_every_package(scripts):
     for pkg in packages:
         assert re.search(rf"^COPY {pkg} \./{pkg}$", text, re.M), f"Dockerfile does not copy {pkg}"
     assert "pip install --no-cache-dir ." in text and "torch==2.13.0" in text
+    # the compiled query is built in the image, not skipped for want of a compiler
+    assert re.search(r"^COPY pyproject\.toml setup\.py \./$", text, re.M) and re.search(r"apt-get install .*\bgcc\b", text)
