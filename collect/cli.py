@@ -10,11 +10,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
 from contextlib import nullcontext
 from pathlib import Path
+
+# One BLAS thread unless the user asked for more. OpenBLAS reads this once, when numpy is first imported (by
+# the imports below): the matrices here are small and the machine is shared with the 1 kHz loop.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from collect.mcap_io import RecordingError
 from sim.errors import first_line

@@ -10,13 +10,24 @@ The Python API every later stage uses::
 Importing this package does not import torch; fitting does.
 """
 
-from learn.data import load_demos
+import importlib
 
-from learn.demos import Demos, DemoError
-from learn.fit import fit
-from learn.modelfile import ModelFileError
-from learn.motion import LearnedMotion
-from learn.store import load_model, save_model
+# Imported on first use (PEP 562): ``import learn.cli`` then loads no numpy before the CLI has chosen the number
+# of BLAS threads (OpenBLAS reads it once, when numpy is first imported). No submodule is named like an export:
+# importing it would rebind the package's attribute to the module.
+_EXPORTS = {"load_model": "learn.store", "save_model": "learn.store", "fit": "learn.fitting", "Demos": "learn.demos",
+            "DemoError": "learn.demos", "LearnedMotion": "learn.motion", "load_demos": "learn.data",
+            "ModelFileError": "learn.modelfile"}
+__all__ = list(_EXPORTS)
 
-__all__ = ["load_model", "save_model", "fit", "Demos", "DemoError", "LearnedMotion", "load_demos",
-           "ModelFileError"]
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'learn' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

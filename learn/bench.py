@@ -90,7 +90,7 @@ def run_lasa(shapes: Sequence[str] | None = None, out_dir: str | Path = "bench/r
     """
     from learn.data import lasa_shapes, load_lasa
     from learn.demos import Demos
-    from learn.fit import fit
+    from learn.fitting import fit
 
     shapes = list(shapes) if shapes else lasa_shapes()
     settings = _settings(preset_name, iterations)
@@ -285,7 +285,7 @@ def run_seeds(shapes: Sequence[str] = SIX, seeds: Sequence[int] = (0, 1, 2, 3, 4
               out_dir: str | Path = "bench/results", progress: bool = True) -> dict:
     """Robustness to the seed: each shape fitted with each seed (all 7 demos); worst / best SEA."""
     from learn.data import load_lasa
-    from learn.fit import fit
+    from learn.fitting import fit
 
     rows: dict[str, dict[str, Any]] = {}
     with Progress(len(shapes) * len(seeds), "bench seeds", enabled=progress) as bar:
@@ -385,7 +385,7 @@ def _periodic_run(name: str, lifted: bool, seed: int, settings) -> dict:
     from learn.check import check
     from learn.cycles import make_cycle_demos, reference_cycle
     from learn.demos import DemoError
-    from learn.fit import fit, learned_cycle
+    from learn.fitting import fit, learned_cycle
 
     demos = make_cycle_demos(name, seed=seed, lifted=lifted)
     t0, c0 = time.perf_counter(), time.process_time()

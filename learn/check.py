@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from learn.fit import learned_cycle, one_mm
+from learn.fitting import learned_cycle, one_mm
 from learn.metrics import box_convergence, cycle_reach, cycle_size, grid_starts
 from learn.motion import LearnedMotion
 from learn.rollout import task_velocity

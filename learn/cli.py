@@ -20,6 +20,11 @@ import os
 import sys
 from pathlib import Path
 
+# One BLAS thread unless the user asked for more. OpenBLAS reads this once, when numpy is first imported (by
+# the imports below); the matrices here are small and the machine shared: two threads made a LASA fit slower
+# (`learn fit lasa:Angle`, 7 alternating runs: 3.69 s median against 4.29 s).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 from learn.demos import DemoError
 from learn.errors import first_line
 from learn.modelfile import ModelFileError
@@ -127,7 +132,7 @@ def cmd_fit(a: argparse.Namespace) -> int:
     from contextlib import nullcontext
 
     from learn.figure_process import FigureProcess
-    from learn.fit import evaluate_fit, fit, jsonable
+    from learn.fitting import evaluate_fit, fit, jsonable
     from learn.metrics import reproductions
     from learn.rollout import task_velocity
     from learn.store import save_model
@@ -214,8 +219,7 @@ def _demo_list(text: str) -> list[int]:
 
 
 def _threads() -> None:
-    # the machine is shared: one thread unless the user asked for more; torch (periodic fits, the
-    # SEDS/CLF-DM peers) reads OMP_NUM_THREADS when it is first imported
+    # torch (periodic fits, the SEDS/CLF-DM peers) reads OMP_NUM_THREADS when it is first imported, set above
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(max(int(os.environ["OMP_NUM_THREADS"] or 1), 1))

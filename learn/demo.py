@@ -15,7 +15,7 @@ def run_demo(out: Path, shape: str = "Angle", cycle: str = "bean", iterations: i
     from learn.check import check
     from learn.cli import fit_table
     from learn.data import load_demos
-    from learn.fit import fit
+    from learn.fitting import fit
     from learn.plots import plot_motion
     from learn.store import save_model
     from learn.train import preset

@@ -74,7 +74,7 @@ def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = N
     if motion.kind == "discrete":
         ax.plot([motion.target_task[0]], [motion.target_task[1]], "o", color="white", ms=6, mec="black", label="target")
     else:
-        from learn.fit import learned_cycle
+        from learn.fitting import learned_cycle
         cycle, _ = learned_cycle(motion)
         c = np.vstack([cycle, cycle[:1]])
         ax.plot(c[:, 0], c[:, 1], "-", color="yellow", lw=2.0, label="learned cycle")

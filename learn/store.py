@@ -1,7 +1,7 @@
 """Save and load a :class:`~learn.motion.LearnedMotion` as one model file (``learn.modelfile``, no pickle).
 
 The file's JSON header carries ``meta = {"format": "lfd-motion", "schema": 2, ...metadata}`` where the
-metadata (see ``learn.fit``) holds kind, dims, target, scale, frame, architecture, training and
+metadata (see ``learn.fitting``) holds kind, dims, target, scale, frame, architecture, training and
 metrics; the arrays are the field's weights. Every way a file can be wrong — unreadable, foreign,
 tampered, truncated, another schema, an unknown kind, missing arrays, wrong shapes — raises
 :class:`~learn.modelfile.ModelFileError` with one line naming the file and the problem.

@@ -12,9 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 from pathlib import Path
+
+# One BLAS thread unless the user asked for more. OpenBLAS reads this once, when numpy is first imported (by
+# the imports below): the matrices here are small and the machine is shared with the 1 kHz loop.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from serve.swap import SwapSettings
 from sim.bus.limits import VelocityLimits

@@ -51,7 +51,7 @@ def distance_to_polyline(x: np.ndarray, cycle: np.ndarray) -> np.ndarray:
 
 
 def world_cycle(motion) -> np.ndarray:
-    from learn.fit import learned_cycle
+    from learn.fitting import learned_cycle
 
     c, _ = learned_cycle(motion, n=600)
     return motion.frame.to_world(c) if motion.frame is not None else c

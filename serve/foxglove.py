@@ -19,7 +19,7 @@ from sim.faces.foxglove import FoxgloveSettings, LiveView, Overlay
 
 def cycle_in_world(motion: Any) -> np.ndarray:
     """The learned limit cycle of periodic ``motion`` (N, 3) in world coordinates."""
-    from learn.fit import learned_cycle
+    from learn.fitting import learned_cycle
 
     z, _ = learned_cycle(motion, 400)
     return motion.frame.to_world(z) if motion.frame is not None else z

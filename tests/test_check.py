@@ -7,7 +7,7 @@ from learn.check import check
 from learn.cycles import make_cycle_demos
 from learn.data import load_lasa
 from learn.demos import Demos
-from learn.fit import fit
+from learn.fitting import fit
 from learn.motion import LearnedMotion
 from learn.train import preset
 

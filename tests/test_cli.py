@@ -96,3 +96,36 @@ def test_preset_names_offered_by_the_cli_are_the_training_presets():
     from learn.train import PRESETS
 
     assert set(PRESET_NAMES) == set(PRESETS)
+
+
+def _threads_after_import(modules: str, **env: str) -> int:
+    """OS threads of a fresh Python that imported ``modules`` and numpy and multiplied two matrices."""
+    probe = f"import os, {modules}numpy; numpy.ones((64, 64)) @ numpy.ones((64, 64)); print(len(os.listdir('/proc/self/task')))"
+    clean = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env={**clean, **env}, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return int(r.stdout.split()[-1])
+
+
+@pytest.mark.parametrize("cli", ["learn.cli", "sim.cli", "serve.cli", "collect.cli"])
+def test_every_command_runs_one_blas_thread_unless_asked(cli):
+    """OpenBLAS reads OMP_NUM_THREADS once, when numpy is first imported: each CLI module sets it before that."""
+    assert _threads_after_import("") >= 2, "numpy alone starts no BLAS thread here: the test below could not fail"
+    one = _threads_after_import(f"{cli}, ")
+    assert _threads_after_import(f"{cli}, ", OMP_NUM_THREADS="2") == one + 1      # the user's choice is kept
+
+
+def test_the_package_imports_lazily_and_its_names_stay_what_they_name():
+    """``import learn`` loads no numpy (the CLIs choose the BLAS threads first); an exported name is the
+    function or class even when its module was imported before (no module shadows it)."""
+    probe = ("import sys, learn; assert 'numpy' not in sys.modules, 'import learn loaded numpy'\n"
+             "import learn.fitting, learn.store, learn.data, learn.demos, learn.motion, learn.modelfile\n"
+             "from learn import *\n"
+             "assert all(callable(v) for v in (fit, load_model, save_model, load_demos, Demos, LearnedMotion))\n"
+             "assert issubclass(DemoError, Exception) and issubclass(ModelFileError, Exception)\n"
+             "assert learn.fit is fit and sorted(learn.__all__) == sorted(['load_model', 'save_model', 'fit', "
+             "'Demos', 'DemoError', 'LearnedMotion', 'load_demos', 'ModelFileError'])")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=ENV, timeout=120)
+    assert r.returncode == 0, r.stderr
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        __import__("learn").nothing

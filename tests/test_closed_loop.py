@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from learn import Demos, fit, save_model
-from learn.fit import learned_cycle
+from learn.fitting import learned_cycle
 from learn.train import PRESETS
 from sim.bus.transport import free_port
 from sim.ticklog import read_tick_log

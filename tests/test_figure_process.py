@@ -8,7 +8,7 @@ import numpy as np
 from learn.data import load_lasa
 from learn.demos import Demos
 from learn.figure_process import FigureProcess
-from learn.fit import fit
+from learn.fitting import fit
 from learn.metrics import reproductions
 from learn.plots import plot_motion
 from learn.rollout import task_velocity

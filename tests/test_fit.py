@@ -6,7 +6,7 @@ import pytest
 from learn.cycles import make_cycle_demos
 from learn.data import load_lasa
 from learn.demos import DemoError, Demos
-from learn.fit import fit
+from learn.fitting import fit
 from learn.train import preset
 
 
@@ -90,6 +90,6 @@ def test_task_frame_from_metadata_gives_world_velocities():
 
 
 def test_metadata_is_strict_json():
-    from learn.fit import jsonable
+    from learn.fitting import jsonable
     assert jsonable({"a": float("nan"), "b": [1.0, float("inf")], "c": np.arange(2)}) == \
         {"a": None, "b": [1.0, None], "c": [0, 1]}

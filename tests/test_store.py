@@ -7,7 +7,7 @@ from learn import modelfile
 from learn.cycles import make_cycle_demos
 from learn.data import load_lasa
 from learn.demos import Demos
-from learn.fit import fit
+from learn.fitting import fit
 from learn.modelfile import ModelFileError
 from learn.store import load_model, save_model
 from learn.train import preset

@@ -86,7 +86,7 @@ def test_star_shaped_loops_are_left_alone(name):
 def test_an_s_shaped_loop_is_refused_by_the_fit_with_a_clear_error():
     from learn.cycles import make_cycle_demos
     from learn.demos import DemoError
-    from learn.fit import fit
+    from learn.fitting import fit
 
     assert "s_band" in BEYOND_UNBENDING
     with pytest.raises(DemoError, match="could not be made star-shaped") as e:
