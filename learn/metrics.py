@@ -106,28 +106,64 @@ def vrmse(velocity: VelocityFn, x: np.ndarray, t: np.ndarray) -> float:
 
 
 def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Classic DTW with Euclidean cost, one anti-diagonal at a time on a skewed layout
-    (``S[i + j, i] = D[i, j]``) so that every step is a few contiguous slices."""
+    """Classic DTW with Euclidean cost between the curves ``a`` (n, d) and ``b`` (m, d) (or (n,), (m,))."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.ndim == 1:
         a, b = a[:, None], b[:, None]
-    n, m = len(a), len(b)
-    cost = np.sqrt(sum(np.subtract.outer(a[:, k], b[:, k]) ** 2 for k in range(a.shape[1])))   # (n, m)
-    S = np.full((n + m + 1, n + 1), np.inf)
-    C = np.full((n + m + 1, n + 1), np.inf)
-    ii, jj = np.meshgrid(np.arange(1, n + 1), np.arange(1, m + 1), indexing="ij")
-    C[ii + jj, ii] = cost                       # C[i + j, i] = cost[i − 1, j − 1]
-    S[0, 0] = 0.0
-    for d in range(2, n + m + 1):
-        lo, hi = max(1, d - m), min(n, d - 1)   # rows i on this anti-diagonal (j = d − i in 1..m)
-        S[d, lo:hi + 1] = C[d, lo:hi + 1] + np.minimum(np.minimum(S[d - 1, lo - 1:hi], S[d - 2, lo - 1:hi]),
-                                                       S[d - 1, lo:hi + 1])
-    return float(S[n + m, n])
+    return float(dtw_distances(a[None], b[None])[0])
+
+
+def dtw_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`dtw_distance` of each pair of a batch: ``a`` (B, n, d), ``b`` (B, m, d) -> (B,).
+
+    One anti-diagonal ``i + j = s`` of the table ``D[i, j] = c(i, j) + min(D[i−1, j], D[i−1, j−1], D[i, j−1])`` at a
+    time, for the whole batch at once (the steps, not the arithmetic, are the cost): the cells of a diagonal
+    depend only on the two before it, and their costs are one slice of ``a`` against one slice of ``b``
+    reversed, so memory is O(n B)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    B, n, m = a.shape[0], a.shape[1], b.shape[1]
+    A = np.ascontiguousarray(a.transpose(2, 1, 0))               # (d, n, B)
+    R = np.ascontiguousarray(b[:, ::-1].transpose(2, 1, 0))      # (d, m, B): R[:, m − j] = b[:, j − 1]
+    # three diagonals by i, reused in turn: a cell a diagonal does not write is inf or never read by the next two
+    diag = [np.full((n + 1, B), np.inf) for _ in range(3)]
+    diag[0][0] = 0.0                                            # D[0, 0] = 0, diagonal 0
+    cost, tmp = np.empty((n, B)), np.empty((n, B))
+    for s in range(2, n + m + 1):
+        prev2, prev, cur = diag[(s - 2) % 3], diag[(s - 1) % 3], diag[s % 3]     # diagonals s − 2, s − 1, s
+        cur[0] = np.inf                         # D[0, s] (diagonal 0's buffer held D[0, 0] = 0)
+        lo, hi = max(1, s - m), min(n, s - 1)   # rows i on this diagonal (j = s − i in 1..m)
+        k = hi - lo + 1
+        c, t = cost[:k], tmp[:k]
+        np.subtract(A[0, lo - 1:hi], R[0, m - s + lo:m - s + hi + 1], out=c)
+        c *= c
+        for q in range(1, A.shape[0]):
+            np.subtract(A[q, lo - 1:hi], R[q, m - s + lo:m - s + hi + 1], out=t)
+            t *= t
+            c += t
+        np.sqrt(c, out=c)
+        np.minimum(prev[lo - 1:hi], prev2[lo - 1:hi], out=t)
+        np.minimum(t, prev[lo:hi + 1], out=t)
+        np.add(c, t, out=cur[lo:hi + 1])
+    return diag[(n + m) % 3][n].copy()
 
 
 def dtwd(x: np.ndarray, xh: np.ndarray) -> float:
     """DTW distance divided by the demo's length (its number of samples)."""
     return dtw_distance(x, xh) / len(x)
+
+
+def dtwds(xs: Sequence[np.ndarray], xhs: Sequence[np.ndarray]) -> list[float]:
+    """:func:`dtwd` of each pair, pairs of equal shapes computed as one batch."""
+    out = [math.nan] * len(xs)
+    groups: dict[tuple, list[int]] = {}
+    for i, (x, xh) in enumerate(zip(xs, xhs)):
+        groups.setdefault((np.shape(x), np.shape(xh)), []).append(i)
+    for (shape, _), idx in groups.items():
+        a = np.stack([np.asarray(xs[i], dtype=np.float64).reshape(shape[0], -1) for i in idx])
+        b = np.stack([np.asarray(xhs[i], dtype=np.float64).reshape(len(xhs[i]), -1) for i in idx])
+        for i, v in zip(idx, dtw_distances(a, b)):
+            out[i] = float(v) / shape[0]
+    return out
 
 
 def final_error(x: np.ndarray, xh: np.ndarray) -> float:
@@ -234,15 +270,17 @@ def discrete_metrics(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequenc
     """
     repro = list(repro) if repro is not None else reproductions(velocity, xs, ts)
     per: dict[str, list[float]] = {"sea": [], "vrmse": [], "dtwd": [], "final_error": []}
-    for x, t, xh in zip(xs, ts, repro):
+    finite = [i for i, xh in enumerate(repro) if np.isfinite(xh).all()]
+    dtw = dict(zip(finite, dtwds([xs[i] for i in finite], [repro[i] for i in finite])))
+    for i, (x, t, xh) in enumerate(zip(xs, ts, repro)):
         x = np.asarray(x, dtype=np.float64)
-        if not np.isfinite(xh).all():
+        if i not in dtw:
             for k in per:
                 per[k].append(math.inf)
             continue
         per["sea"].append(swept_error_area(scale * x, scale * xh))
         per["vrmse"].append(vrmse(lambda p: scale * velocity(p / scale), scale * x, t))
-        per["dtwd"].append(dtwd(x, xh))
+        per["dtwd"].append(dtw[i])
         per["final_error"].append(final_error(x, xh))
     conv = grid_convergence(velocity, xs, ts, target, tol=tol) if convergence else None
     return DiscreteMetrics(protocol=PROTOCOL, scale=float(scale),

@@ -307,7 +307,7 @@ PEER_NAMES = ("DMP", "CLF-DM", "SEDS")
 
 def score_peer(name: str, demos, train: list[int], test: list[int], seed: int = 0, stride: int = 4) -> dict:
     """Fit peer ``name`` on demos ``train`` of a LASA shape and score demos ``test`` (raw mm)."""
-    from learn.metrics import dtwd, grid_starts, bbox, swept_error_area, discrete_metrics
+    from learn.metrics import dtwds, grid_starts, bbox, swept_error_area, discrete_metrics
     from learn.rollout import reproduce_all
 
     ends = np.stack([demos.x[i][-1] for i in train])
@@ -319,14 +319,15 @@ def score_peer(name: str, demos, train: list[int], test: list[int], seed: int = 
     xs_test, ts_test = [demos.x[i] for i in test], [demos.t[i] for i in test]
     if name == "DMP":
         dmp = fit_dmp(zs, ts)
-        sea, vr, dw = [], [], []
+        sea, vr, xhs = [], [], []
         for x, t in zip(xs_test, ts_test):
             y, yd = dmp.reproduce((x[0] - origin) / scale, t)
             xh = origin + scale * y
             v = np.gradient(x, t, axis=0)
             sea.append(swept_error_area(x, xh))
             vr.append(float(np.sqrt(np.mean(((v - scale * yd) ** 2).sum(1)))))
-            dw.append(dtwd(x, xh))
+            xhs.append(xh)
+        dw = dtwds(xs_test, xhs)
         lo, hi = bbox(xs_test)
         duration = float(np.mean([t[-1] - t[0] for t in ts_test]))
         ends_ = origin + scale * dmp.end_points((grid_starts(lo, hi) - origin) / scale, 5 * duration)

@@ -67,16 +67,28 @@ def test_dtw_time_shift_is_free_and_offset_is_not():
     assert M.dtw_distance(a, a + [0.0, 0.5]) == pytest.approx(4 * 0.5)
 
 
-def test_dtw_matches_plain_recursion_on_random_curves():
-    rng = np.random.default_rng(1)
-    a, b = rng.normal(size=(7, 2)), rng.normal(size=(5, 2))
+def _plain_dtw(a: np.ndarray, b: np.ndarray) -> float:
     C = np.linalg.norm(a[:, None] - b[None], axis=2)
-    D = np.full((8, 6), np.inf)
+    D = np.full((len(a) + 1, len(b) + 1), np.inf)
     D[0, 0] = 0
-    for i in range(1, 8):
-        for j in range(1, 6):
+    for i in range(1, len(a) + 1):
+        for j in range(1, len(b) + 1):
             D[i, j] = C[i - 1, j - 1] + min(D[i - 1, j], D[i, j - 1], D[i - 1, j - 1])
-    assert M.dtw_distance(a, b) == pytest.approx(D[7, 5])
+    return float(D[-1, -1])
+
+
+@pytest.mark.parametrize("n,m,d", [(7, 5, 2), (5, 7, 2), (1, 6, 3), (6, 1, 1), (1, 1, 2), (30, 30, 3)])
+def test_dtw_matches_plain_recursion_on_random_curves(n, m, d):
+    rng = np.random.default_rng(n * 100 + m)
+    a, b = rng.normal(size=(n, d)), rng.normal(size=(m, d))
+    assert M.dtw_distance(a, b) == pytest.approx(_plain_dtw(a, b), rel=1e-12)
+
+
+def test_dtw_of_a_batch_is_each_pair_s_own():
+    rng = np.random.default_rng(3)
+    xs = [rng.normal(size=(n, 2)) for n in (12, 12, 9, 12)]
+    xhs = [rng.normal(size=(n, 2)) for n in (12, 12, 9, 10)]       # two pairs of one shape, two of others
+    assert M.dtwds(xs, xhs) == pytest.approx([_plain_dtw(x, xh) / len(x) for x, xh in zip(xs, xhs)], rel=1e-12)
 
 
 def test_vrmse_and_final_error_by_hand():
