@@ -60,6 +60,9 @@ except ImportError:                                  # no C compiler where it wa
     PointQuery = None
 
 COMPILED_QUERY = PointQuery is not None   # whether velocity_point runs compiled
+# batches up to this many points run compiled too: numpy's ~80 µs a call beats the C's ~8 µs a point
+# (460 units) beyond ~18 points (tight loop, 2-D: N = 7 104 → 54 µs, N = 21 150 → 161 µs)
+COMPILED_BATCH_MAX = 16
 _TINY = float(np.finfo(np.float64).tiny)
 
 
@@ -281,6 +284,10 @@ class DiscreteField:
         z = self._check(z)
         if z.shape[0] == 1:
             return self.velocity_one(z[0])[None]
+        if self.compiled and z.shape[0] <= COMPILED_BATCH_MAX:
+            out = np.empty_like(z, order="C")
+            self._point.many(np.ascontiguousarray(z), out)
+            return out
         return self._velocity(z)
 
     def lyapunov(self, z: np.ndarray) -> np.ndarray:

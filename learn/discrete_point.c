@@ -1,7 +1,9 @@
-/* The discrete field's velocity at one point, compiled: learn._discrete_point.PointQuery.
+/* The discrete field's velocity at one point, compiled: learn._discrete_point.PointQuery; query(z) for one point,
+ * query.many(z, out) for a small batch, point by point.
  *
- * The same arithmetic as DiscreteField.velocity_point in learn/discrete.py (its docstring has the equations),
- * on the same three matrices that __init__ builds there, so the two agree to round-off (tests/test_discrete_point.py):
+ * The same arithmetic as DiscreteField.velocity_point_numpy in learn/discrete.py (the module docstring has the
+ * equations), on the same three matrices that DiscreteField.__init__ builds, so the two agree to round-off
+ * (tests/test_discrete_point.py):
  *
  *     [e; arg; arg - pi/2] = P [z, r^2, 1, u]        (D + 2F rows)   e_j = -|z - c_j|^2 / 2 s_j^2, arg = Om u + b
  *     phi = exp(e),  [W^T phi; sum phi] = [W 1]^T phi
@@ -99,46 +101,19 @@ static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
     return 0;
 }
 
-/* query(z) -> tuple of d floats: z' at the normalised point z (a sequence of d numbers). */
-static PyObject *PointQuery_call(PointQuery *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 1) {
-        PyErr_SetString(PyExc_TypeError, "PointQuery.__call__ takes one point");
-        return NULL;
-    }
-    if (self->ft0 == NULL) {                            /* allocated last: set only by a complete __init__ */
-        PyErr_SetString(PyExc_TypeError, "PointQuery was not initialised");
-        return NULL;
-    }
+/* z' at the normalised point z[0..d) into out[0..d): the whole model, no Python objects (callable without the GIL). */
+static void velocity_at(const PointQuery *self, const double *z, double *out) {
     const Py_ssize_t d = self->d, D = self->D, F = self->F, ncol = 2 * d + 2;
     const double *c = self->c;
-    double z[64], ft[64], gu[64], grad[64];   /* d <= 64: checked at construction */
-    PyObject *seq = PySequence_Fast(args[0], "PointQuery: a point is a sequence of numbers");
-    if (seq == NULL) return NULL;
-    if (PySequence_Fast_GET_SIZE(seq) != d) {
-        PyErr_Format(PyExc_ValueError, "PointQuery: expected a point of %zd numbers, got %zd", d,
-                     PySequence_Fast_GET_SIZE(seq));
-        Py_DECREF(seq);
-        return NULL;
-    }
+    double ft[64], gu[64], grad[64], vec[2 * 64 + 2];   /* d <= 64: checked at construction */
     double rr = 0.0;
-    for (Py_ssize_t i = 0; i < d; i++) {
-        z[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
-        if (z[i] == -1.0 && PyErr_Occurred()) {
-            Py_DECREF(seq);
-            return NULL;
-        }
-        rr += z[i] * z[i];
-    }
-    Py_DECREF(seq);
+    for (Py_ssize_t i = 0; i < d; i++) rr += z[i] * z[i];
     const double r = sqrt(rr);
-    PyObject *out = PyTuple_New(d);
-    if (out == NULL) return NULL;
     if (r == 0.0) {                                     /* the target: z' = 0 (hole 1) */
-        for (Py_ssize_t i = 0; i < d; i++) PyTuple_SET_ITEM(out, i, PyFloat_FromDouble(0.0));
-        return out;
+        for (Py_ssize_t i = 0; i < d; i++) out[i] = 0.0;
+        return;
     }
-    double vec[2 * 64 + 2];                             /* [z, r^2, 1, u] */
-    for (Py_ssize_t i = 0; i < d; i++) vec[i] = z[i], vec[d + 2 + i] = z[i] / r;
+    for (Py_ssize_t i = 0; i < d; i++) vec[i] = z[i], vec[d + 2 + i] = z[i] / r;    /* [z, r^2, 1, u] */
     vec[d] = rr, vec[d + 1] = 1.0;
     double sum_phi = 0.0, pre = 0.0;
     for (Py_ssize_t i = 0; i < d; i++) ft[i] = 0.0, gu[i] = 0.0;
@@ -176,16 +151,99 @@ static PyObject *PointQuery_call(PointQuery *self, PyObject *const *args, Py_ssi
     const double beta = 2.0 * c[C_KAPPA] * kV * rr *
                         (1.0 / (1.0 + rr / (c[C_RHO] * c[C_RHO])) + c[C_ETA] * sat / (1.0 + sum_phi / c[C_N0]));
     const double scale = (n + beta) / gg;
+    for (Py_ssize_t i = 0; i < d; i++) out[i] = ft[i] - scale * grad[i];
+}
+
+static int initialised(const PointQuery *self) {
+    if (self->ft0 != NULL) return 1;                    /* allocated last: set only by a complete __init__ */
+    PyErr_SetString(PyExc_TypeError, "PointQuery was not initialised");
+    return 0;
+}
+
+/* query(z) -> tuple of d floats: z' at the normalised point z (a sequence of d numbers). */
+static PyObject *PointQuery_call(PointQuery *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 1) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery.__call__ takes one point");
+        return NULL;
+    }
+    if (!initialised(self)) return NULL;
+    const Py_ssize_t d = self->d;
+    double z[64], v[64];
+    PyObject *seq = PySequence_Fast(args[0], "PointQuery: a point is a sequence of numbers");
+    if (seq == NULL) return NULL;
+    if (PySequence_Fast_GET_SIZE(seq) != d) {
+        PyErr_Format(PyExc_ValueError, "PointQuery: expected a point of %zd numbers, got %zd", d,
+                     PySequence_Fast_GET_SIZE(seq));
+        Py_DECREF(seq);
+        return NULL;
+    }
     for (Py_ssize_t i = 0; i < d; i++) {
-        PyObject *v = PyFloat_FromDouble(ft[i] - scale * grad[i]);
-        if (v == NULL) {
+        z[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (z[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return NULL;
+        }
+    }
+    Py_DECREF(seq);
+    velocity_at(self, z, v);
+    PyObject *out = PyTuple_New(d);
+    if (out == NULL) return NULL;
+    for (Py_ssize_t i = 0; i < d; i++) {
+        PyObject *x = PyFloat_FromDouble(v[i]);
+        if (x == NULL) {
             Py_DECREF(out);
             return NULL;
         }
-        PyTuple_SET_ITEM(out, i, v);
+        PyTuple_SET_ITEM(out, i, x);
     }
     return out;
 }
+
+/* A C-contiguous float64 buffer view ('d'), writable if asked; 0 with an exception set otherwise. */
+static int float64_view(PyObject *obj, Py_buffer *view, int writable, const char *name) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return 0;
+    if (view->itemsize != sizeof(double) || view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_TypeError, "PointQuery.many: %s must hold float64 values", name);
+        PyBuffer_Release(view);
+        return 0;
+    }
+    return 1;
+}
+
+/* many(z, out): z' at each row of z (N, d), written into out (N, d); both C-contiguous float64. */
+static PyObject *PointQuery_many(PointQuery *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "PointQuery.many takes the points and the output array");
+        return NULL;
+    }
+    if (!initialised(self)) return NULL;
+    Py_buffer z, out;
+    if (!float64_view(args[0], &z, 0, "the points")) return NULL;
+    if (!float64_view(args[1], &out, 1, "the output")) {
+        PyBuffer_Release(&z);
+        return NULL;
+    }
+    const Py_ssize_t d = self->d, n = z.len / (Py_ssize_t)sizeof(double) / d;
+    const char *zb = z.buf, *ob = out.buf;
+    if (z.len != out.len || z.len != n * d * (Py_ssize_t)sizeof(double) || (zb < ob + out.len && ob < zb + z.len)) {
+        PyErr_Format(PyExc_ValueError, "PointQuery.many: points and output must be two separate (N, %zd) arrays", d);
+    } else {
+        Py_BEGIN_ALLOW_THREADS                           /* the views keep both buffers alive and in place */
+        for (Py_ssize_t k = 0; k < n; k++) velocity_at(self, (const double *)z.buf + k * d, (double *)out.buf + k * d);
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&z);
+    PyBuffer_Release(&out);
+    if (PyErr_Occurred()) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef PointQuery_methods[] = {
+    {"many", (PyCFunction)(void (*)(void))PointQuery_many, METH_FASTCALL,
+     PyDoc_STR("many(z, out): z' at each row of z (N, d) into out (N, d), both C-contiguous float64 arrays.")},
+    {NULL, NULL, 0, NULL},
+};
 
 static PyObject *PointQuery_vectorcall(PyObject *self, PyObject *const *args, size_t nargsf, PyObject *kwnames) {
     if (kwnames != NULL && PyTuple_GET_SIZE(kwnames) > 0) {
@@ -220,6 +278,7 @@ static PyTypeObject PointQueryType = {
     .tp_init = PointQuery_init_vc,
     .tp_dealloc = (destructor)PointQuery_dealloc,
     .tp_call = PointQuery_tp_call,
+    .tp_methods = PointQuery_methods,
 };
 
 static struct PyModuleDef module = {

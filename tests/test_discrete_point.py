@@ -100,3 +100,22 @@ def test_the_serving_path_in_world_coordinates_is_the_batch_velocity(framed):
     np.testing.assert_allclose(one, motion.velocity(x), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match=r"\(3,\)"):
         motion.velocity_point((0.1, 0.2))
+
+
+def test_small_batches_run_compiled_and_agree_with_numpy():
+    field = _field(2, 9, units=200)
+    z = _points(2, discrete.COMPILED_BATCH_MAX, 10)
+    tol = 1e-11 * np.abs(field._velocity(z)).max(1, keepdims=True) + 1e-14 * np.abs(field.arrays["W"]).sum()
+    assert np.all(np.abs(field.velocity(z) - field._velocity(z)) <= tol)
+    assert np.all(np.abs(field.velocity(z[::2]) - field._velocity(z[::2])) <= tol[::2])     # not contiguous
+    out = np.empty_like(z)
+    field._point.many(z, out)
+    assert np.array_equal(out, field.velocity(z))
+    with pytest.raises(ValueError, match="separate"):
+        field._point.many(z, z)                                     # in place: refused
+    with pytest.raises(ValueError, match="separate"):
+        field._point.many(z, np.empty((len(z), 3)))
+    with pytest.raises(TypeError, match="float64"):
+        field._point.many(z.astype(np.float32), out)
+    with pytest.raises(ValueError, match="contiguous"):
+        field._point.many(z[::2], out[::2])                         # not contiguous
