@@ -1,5 +1,6 @@
 # Every target sets up what it needs itself: `make demo` and `make test` work on a bare Debian machine.
-#   system packages  the tools the tests drive as a person would (apt-get when root; else one line saying what to run)
+#   system packages  gcc and Python's headers (learn/discrete_point.c), and the tools the tests drive as a person
+#                    would (apt-get when root; else one line saying what to run)
 #   .venv            Python and the pinned packages (pyproject.toml); torch==2.13.0 from this machine's disk
 #   .venv/viewer     Foxglove Studio's published build (npm), whose JSON-schema parser the tests run on our schemas
 PYTHON ?= python3
@@ -12,7 +13,7 @@ VIEWER_STAMP := $(VIEWER_DIR)/.installed
 VIEWER_NPM   := @foxglove/studio-base@1.48.0
 
 # Debian package:what shows it is there (a command, or a file for a library)
-DEMO_TOOLS := python3-venv:python-venv
+DEMO_TOOLS := python3-venv:python-venv gcc:gcc python3-dev:python-headers
 TEST_TOOLS := $(DEMO_TOOLS) tmux:tmux xvfb:Xvfb xdotool:xdotool imagemagick:import \
               libgl1-mesa-dri:/usr/lib/*/dri/swrast_dri.so nodejs:node npm:npm
 
@@ -28,6 +29,7 @@ define system_packages
 	    pkg=$${pair%%:*}; probe=$${pair#*:}; \
 	    case "$$probe" in \
 	        python-venv) $(PYTHON) -c "import ensurepip, venv" >/dev/null 2>&1 || missing="$$missing $$pkg" ;; \
+	        python-headers) $(PYTHON) -c "import os, sysconfig; assert os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h'))" >/dev/null 2>&1 || missing="$$missing $$pkg" ;; \
 	        /*) ls $$probe >/dev/null 2>&1 || missing="$$missing $$pkg" ;; \
 	        *) command -v "$$probe" >/dev/null 2>&1 || missing="$$missing $$pkg" ;; \
 	    esac; \
