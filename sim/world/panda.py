@@ -81,18 +81,25 @@ def _floats(v: Sequence[float]) -> list[float]:
 class PandaReading:
     """One read of the arm (7 arm joints only) and its end effector, world frame.
 
-    Two views of the same numbers: numpy arrays (``q``, ``dq``, ``ee_*``; the end-effector ones made when
-    first asked for) for code that computes with them, and the plain floats PyBullet gave (``q9``,
+    Two views of the same numbers: numpy arrays (``q``, ``dq``, ``ee_*``, each made when first asked for) for code that computes with them, and the plain floats PyBullet gave (``q9``,
     ``dq9``: all 9 movable joints; ``xyz``, ``quat``, ``vel``, ``omega``: tuples) for a control tick, where
     numpy's per-call overhead on 3-vectors costs more than the arithmetic.
     """
 
-    __slots__ = ("qdq", "q9", "dq9", "xyz", "quat", "vel", "omega")
+    __slots__ = ("_qdq", "q9", "dq9", "xyz", "quat", "vel", "omega")
 
-    def __init__(self, qdq: np.ndarray, q9: list[float], dq9: list[float], link: tuple):
-        self.qdq = qdq                 # (2, 7): q and dq of the arm, one array (rad, rad/s)
+    def __init__(self, q9: list[float], dq9: list[float], link: tuple):
+        self._qdq: np.ndarray | None = None
         self.q9, self.dq9 = q9, dq9
         self.xyz, self.quat, self.vel, self.omega = link[4], link[5], link[6], link[7]
+
+    @property
+    def qdq(self) -> np.ndarray:
+        """(2, 7): q and dq of the arm, one array (rad, rad/s); made when first asked for (a control tick far
+        from the joint limits never does)."""
+        if self._qdq is None:
+            self._qdq = np.array((self.q9[:N_ARM], self.dq9[:N_ARM]))
+        return self._qdq
 
     @property
     def q(self) -> np.ndarray:
@@ -201,7 +208,7 @@ class Panda:
         q9, dq9 = [x[0] for x in s], [x[1] for x in s]
         self._fingers, self._finger_velocities = q9[N_ARM:], dq9[N_ARM:]
         ls = pb.getLinkState(self.body, EE_LINK, 1, 1, physicsClientId=self.client)   # with velocity, with FK
-        return PandaReading(np.array((q9[:N_ARM], dq9[:N_ARM])), q9, dq9, ls)
+        return PandaReading(q9, dq9, ls)
 
     # ------------------------------------------------------------ kinematics and dynamics
     def jacobian(self, q: Sequence[float] | None = None) -> np.ndarray:
