@@ -54,6 +54,7 @@ class FigureProcess:
                 if self._conn.poll(WAIT_S):
                     ok, value = self._conn.recv()
                     if ok:
+                        self._stop(drawn=True)
                         return value
             except (EOFError, OSError):        # the process died
                 pass
@@ -63,9 +64,13 @@ class FigureProcess:
         motion, path, demos, repro = self._job
         return plot_motion(motion, path, demos=demos, reproductions=repro)
 
-    def _stop(self) -> None:
+    def _stop(self, drawn: bool = False) -> None:
+        """Stop the process. Once it has sent the figure (``drawn``: the PNG is written and closed) it is ended
+        at once: its interpreter's teardown, matplotlib's included, took 0.1–0.25 s that the command waited for."""
         if self._proc is None:
             return
+        if drawn:
+            self._proc.terminate()
         try:
             self._conn.send(None)
         except Exception:
