@@ -87,7 +87,7 @@ def load_servable(path: str | Path, settings: SwapSettings = SwapSettings()) -> 
                           "(fit it with a task frame)")
     probe = np.asarray(model.target, dtype=np.float64).reshape(-1)
     with np.errstate(all="ignore"):
-        v = np.asarray(model.velocity(probe + 0.01))
+        v = np.asarray(model.velocity_point(tuple((probe + 0.01).tolist())))    # the call the 1 kHz path makes
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise SwapRefused(f"{path}: model gives a non-finite or misshaped velocity near its target")
     if settings.check:
