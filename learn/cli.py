@@ -219,10 +219,9 @@ def _demo_list(text: str) -> list[int]:
 
 
 def _threads() -> None:
-    # torch (periodic fits, the SEDS/CLF-DM peers) reads OMP_NUM_THREADS when it is first imported, set above
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # torch (periodic fits, the SEDS/CLF-DM peers) reads OMP_NUM_THREADS, set at the top, when first imported
     if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(max(int(os.environ["OMP_NUM_THREADS"] or 1), 1))
+        sys.modules["torch"].set_num_threads(max(int(os.environ.get("OMP_NUM_THREADS") or 1), 1))
 
 
 def build_parser() -> argparse.ArgumentParser:

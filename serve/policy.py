@@ -92,14 +92,19 @@ class PolicySettings:
     swap: SwapSettings = SwapSettings()
 
 
+def compiled_query(model: Any) -> bool:
+    """Whether the model's 1 kHz query runs compiled (learn/discrete_point.c) or in numpy (built without a C
+    compiler)."""
+    return bool(getattr(getattr(model, "field", None), "compiled", False))
+
+
 def model_summary(model: Any, path: Path | None) -> dict:
     meta = getattr(model, "metadata", {}) or {}
     return {
         "path": str(path) if path else None,
         "kind": getattr(model, "kind", None),
         "target_world": [float(x) for x in np.asarray(model.target).reshape(-1)],
-        # whether the 1 kHz query runs compiled (learn/discrete_point.c) or in numpy (built without a C compiler)
-        "compiled_query": bool(getattr(getattr(model, "field", None), "compiled", False)),
+        "compiled_query": compiled_query(model),
         "metadata": json.loads(json.dumps(meta, default=str)),
     }
 
@@ -210,7 +215,7 @@ class PolicyNode:
         self._states_name = io.get("states")
         log.info("policy up: %s (%s) on %s -> %s", self._model_path, getattr(self._model, "kind", "?"),
                  io.get("states"), io.get("commands"))
-        if getattr(self._model, "kind", None) == "discrete" and not model_summary(self._model, None)["compiled_query"]:
+        if getattr(self._model, "kind", None) == "discrete" and not compiled_query(self._model):
             log.warning("the compiled query (learn/discrete_point.c) is not built: the model runs in numpy, "
                         "~3x slower per state; reinstall with a C compiler (pip install -e .)")
         return self

@@ -81,9 +81,10 @@ def _floats(v: Sequence[float]) -> list[float]:
 class PandaReading:
     """One read of the arm (7 arm joints only) and its end effector, world frame.
 
-    Two views of the same numbers: numpy arrays (``q``, ``dq``, ``ee_*``, each made when first asked for) for code that computes with them, and the plain floats PyBullet gave (``q9``,
-    ``dq9``: all 9 movable joints; ``xyz``, ``quat``, ``vel``, ``omega``: tuples) for a control tick, where
-    numpy's per-call overhead on 3-vectors costs more than the arithmetic.
+    Two views of the same numbers: numpy arrays (``q``, ``dq``, ``ee_*``, each made when first asked for) for
+    code that computes with them, and the plain floats PyBullet gave (``q9``, ``dq9``: all 9 movable joints;
+    ``xyz``, ``quat``, ``vel``, ``omega``: tuples) for a control tick, where numpy's per-call overhead on
+    3-vectors costs more than the arithmetic.
     """
 
     __slots__ = ("_qdq", "q9", "dq9", "xyz", "quat", "vel", "omega")
