@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from operator import mul
 from typing import Sequence
@@ -338,6 +339,23 @@ def _pull_back_samples(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig,
     return np.concatenate(xs), np.concatenate(ys)
 
 
+def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray,
+                            block: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """PᵀP and PᵀT of step 1's ridge regression: rows P = φ(x) − φ(0) and targets T = y + k S(r) x over the
+    samples (x, y), summed over blocks of rows so that P (samples × units) is never held whole."""
+    k, R = field.cfg.k, field.cfg.R
+    D, d = len(field._phi0), field.dim
+    PtP, PtY = np.zeros((D, D)), np.zeros((D, d))
+    for i in range(0, len(Xa), block):
+        x, y = Xa[i:i + block], Ya[i:i + block]
+        P = field._units(x)
+        P -= field._phi0
+        sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / R ** 2)
+        PtP += P.T @ P
+        PtY += P.T @ (y + (k * sat)[:, None] * x)
+    return PtP, PtY
+
+
 def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, b: np.ndarray,
                max_iter: int, progress: bool) -> tuple[np.ndarray, int, float]:
     """L-BFGS on mean max(cos(∇V, v) + m, 0)² + λ|a|² over a (analytic gradient)."""
@@ -400,14 +418,41 @@ def _masked_error(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targe
     return float((r * r).sum())
 
 
+class _NormalEquations:
+    """Σ JᵀJ and Σ Jᵀr of row blocks of a Jacobian J, summed on one worker thread while the caller makes the
+    next blocks. BLAS releases the GIL, so on a second core the products (40 % of a rollout's sensitivities
+    done inline) overlap the rollout; one worker adds the blocks in the order they were given."""
+
+    def __init__(self, pool: ThreadPoolExecutor, width: int):
+        self._pool, self._pending = pool, []
+        self.JtJ, self.Jtr = np.zeros((width, width)), np.zeros(width)
+
+    def add(self, J: np.ndarray, r: np.ndarray) -> None:
+        self._pending.append(self._pool.submit(self._accumulate, J, r))
+
+    def _accumulate(self, J: np.ndarray, r: np.ndarray) -> None:
+        self.JtJ += J.T @ J
+        self.Jtr += J.T @ r
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        for f in self._pending:
+            f.result()
+        return self.JtJ, self.Jtr
+
+
+_BLOCK_STEPS = 16     # rollout steps per block of sensitivity rows handed to the worker
+
+
 def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targets: np.ndarray,
-                         mask: np.ndarray):
+                         mask: np.ndarray, pool: ThreadPoolExecutor):
     """``_masked_error`` and the Gauss-Newton terms Σ SᵀS, Σ Sᵀr of the sensitivity S = ∂x̂/∂vec(W)
-    (propagated by the linearised Euler step S ← S + h (∂ż/∂x S + ∂ż/∂W)) along the same RK4 rollouts."""
+    (propagated by the linearised Euler step S ← S + h (∂ż/∂x S + ∂ż/∂W)) along the same RK4 rollouts;
+    the sums are taken on ``pool`` (one worker) while the rollout goes on."""
     n, d = starts.shape
     D = field._D
     x = starts.copy()
     S = np.zeros((n, d, D * d))
+    normal = _NormalEquations(pool, D * d)
     rows: list[np.ndarray] = []
     res: list[np.ndarray] = []
     err, eps = 0.0, 1e-6
@@ -431,8 +476,10 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
         live = m > 0
         rows.append(S[live].reshape(-1, D * d))
         res.append(r[live].reshape(-1))
-    J, r = np.concatenate(rows), np.concatenate(res)
-    return err, J.T @ J, J.T @ r
+        if len(rows) == _BLOCK_STEPS or k == len(h) - 1:
+            normal.add(np.concatenate(rows), np.concatenate(res))
+            rows, res = [], []
+    return (err, *normal.result())
 
 
 def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], PtP: np.ndarray, PtY: np.ndarray,
@@ -468,25 +515,26 @@ def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], Pt
         return float(np.sum(W * (Hr @ W)) - 2 * np.sum(W * PtY))
 
     W = field.arrays["W"]
-    err, H, g = _rollout_sensitivity(field, starts, h, targets, mask)
-    E = err / nk + alpha * ridge(W)
-    for it in range(cfg.polish):
-        grad = g / nk + alpha * (Hr @ W - PtY).reshape(-1)
-        step = -np.linalg.solve(H / nk + alpha * Hr_big + 1e-12 * np.eye(D * d), grad).reshape(D, d)
-        for frac in (1.0, 0.5, 0.25):
-            Wn = W + frac * step
-            cand = DiscreteField(cfg, {**field.arrays, "W": Wn})
-            with np.errstate(all="ignore"):
-                if it + 1 < cfg.polish:
-                    errn, Hn, gn = _rollout_sensitivity(cand, starts, h, targets, mask)
-                else:                  # the last step needs no sensitivities
-                    errn, Hn, gn = _masked_error(cand, starts, h, targets, mask), None, None
-            En = errn / nk + alpha * ridge(Wn)
-            if math.isfinite(En) and En < E:
-                field, W, E, H, g = cand, Wn, En, Hn, gn
+    with ThreadPoolExecutor(1, thread_name_prefix="lfd-polish") as pool:    # the sensitivities' Σ JᵀJ
+        err, H, g = _rollout_sensitivity(field, starts, h, targets, mask, pool)
+        E = err / nk + alpha * ridge(W)
+        for it in range(cfg.polish):
+            grad = g / nk + alpha * (Hr @ W - PtY).reshape(-1)
+            step = -np.linalg.solve(H / nk + alpha * Hr_big + 1e-12 * np.eye(D * d), grad).reshape(D, d)
+            for frac in (1.0, 0.5, 0.25):
+                Wn = W + frac * step
+                cand = DiscreteField(cfg, {**field.arrays, "W": Wn})
+                with np.errstate(all="ignore"):
+                    if it + 1 < cfg.polish:
+                        errn, Hn, gn = _rollout_sensitivity(cand, starts, h, targets, mask, pool)
+                    else:              # the last step needs no sensitivities
+                        errn, Hn, gn = _masked_error(cand, starts, h, targets, mask), None, None
+                En = errn / nk + alpha * ridge(Wn)
+                if math.isfinite(En) and En < E:
+                    field, W, E, H, g = cand, Wn, En, Hn, gn
+                    break
+            else:
                 break
-        else:
-            break
     return field
 
 
@@ -517,19 +565,20 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
     b = rng.uniform(0.0, 2 * np.pi, cfg.g_features)
     field = DiscreteField(cfg, {"C": C, "S": S, "W": np.zeros((D, dim)), "Om": Om0, "b": b, "a": np.zeros(len(Om0))})
 
-    # 1. the proposal's output layer, closed form: one solution per ridge λ
+    # 1. the proposal's output layer, closed form: one solution per ridge λ. Its normal equations are summed
+    #    on a worker thread (big numpy products, the GIL released) while step 2 runs here.
     Xa, Ya = _pull_back_samples(X, Y, cfg, rng)
-    P = field._units(Xa) - field._phi0
-    sat = 1.0 / np.sqrt(1.0 + (Xa * Xa).sum(1) / cfg.R ** 2)
-    PtP, PtY = P.T @ P, P.T @ (Ya + (k * sat)[:, None] * Xa)
+    with ThreadPoolExecutor(1, thread_name_prefix="lfd-ridge") as pool:
+        normal = pool.submit(_ridge_normal_equations, field, Xa, Ya)
+        # 2. the Lyapunov shape, one per bandwidth
+        stride = max(1, len(X) // 2000)
+        shapes = [_fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, min(cfg.g_iterations, settings.iterations),
+                             progress) for bw in cfg.g_bandwidths]
+        PtP, PtY = normal.result()
     Ws = [np.linalg.solve(PtP + lam * len(Xa) * np.eye(D), PtY) for lam in cfg.ridges]
-    # 2. the Lyapunov shape, one per bandwidth; of all (λ, bandwidth) pairs the one whose RK4
-    #    reproductions from the demos' starts track them best is kept
-    stride = max(1, len(X) // 2000)
+    # 3. of all (λ, bandwidth) pairs the one whose RK4 reproductions from the demos' starts track them best
     best, nit = (math.inf, None, math.nan, None), 0
-    for bw in cfg.g_bandwidths:
-        a, it, loss = _fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, min(cfg.g_iterations, settings.iterations),
-                                 progress)
+    for bw, (a, it, loss) in zip(cfg.g_bandwidths, shapes):
         nit += it
         for W, lam in zip(Ws, cfg.ridges):
             candidate = DiscreteField(cfg, {"C": C, "S": S, "W": W, "Om": Om0 * bw, "b": b, "a": a})

@@ -152,3 +152,46 @@ def test_fit_is_reproducible_with_a_seed(trained):
 def test_fit_rejects_bad_demos(z, t, message):
     with pytest.raises(ValueError, match=message):
         fit_discrete(z, t, TrainSettings(), progress=False)
+
+
+def test_ridge_normal_equations_summed_in_blocks_equal_the_whole_product(trained):
+    from learn.discrete import _ridge_normal_equations
+
+    field = trained[0]
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(scale=0.5, size=(50, 2)), rng.normal(size=(50, 2))
+    P = field._units(x) - field._phi0
+    sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / field.cfg.R ** 2)
+    PtP, PtY = _ridge_normal_equations(field, x, y, block=7)
+    np.testing.assert_allclose(PtP, P.T @ P, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(PtY, P.T @ (y + (field.cfg.k * sat)[:, None] * x), rtol=1e-12, atol=1e-12)
+
+
+def test_rollout_sensitivity_gives_the_gradient_of_the_rollout_error(trained):
+    """Σ Sᵀr, summed block by block on the worker thread, is half the gradient of Σ|x̂ − target|² along a random
+    direction of W (central differences of the RK4 rollouts themselves), and Σ SᵀS is symmetric."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from learn.discrete import _BLOCK_STEPS, _masked_error, _rollout_sensitivity
+
+    field, _, zs, ts = trained
+    steps = 3 * _BLOCK_STEPS + 5                       # several blocks and a short last one
+    idx = np.linspace(0, len(ts[0]) - 1, steps + 1).round().astype(int)
+    starts = np.stack([z[0] for z in zs])
+    h = np.stack([np.diff(t[idx]) for t in ts], axis=1)
+    targets = np.stack([z[idx[1:]] for z in zs], axis=1)
+    mask = np.ones(h.shape)
+    mask[::3, 0] = 0.0                                 # masked samples leave both sums
+    with ThreadPoolExecutor(1) as pool:
+        err, H, g = _rollout_sensitivity(field, starts, h, targets, mask, pool)
+    assert err == pytest.approx(_masked_error(field, starts, h, targets, mask), rel=1e-12)
+    np.testing.assert_allclose(H, H.T, rtol=1e-12, atol=1e-9)
+    dW = np.random.default_rng(0).normal(size=field.arrays["W"].shape)
+    eps = 1e-4
+
+    def error_at(W):
+        return _masked_error(DiscreteField(field.cfg, {**field.arrays, "W": W}), starts, h, targets, mask)
+
+    W = field.arrays["W"]
+    slope = (error_at(W + eps * dW) - error_at(W - eps * dW)) / (2 * eps)
+    assert 2 * g @ dW.reshape(-1) == pytest.approx(slope, rel=0.1)     # Euler-linearised S: 4 % off here
