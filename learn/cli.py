@@ -141,14 +141,17 @@ def cmd_fit(a: argparse.Namespace) -> int:
     _threads()
     settings = preset(a.preset) if a.iterations is None else preset(a.preset, iterations=a.iterations)
     png = out.with_name(out.name + ".png")
-    # the figure's process imports matplotlib during the fit and draws during the metrics: a second core's work
+    # the figure's process imports matplotlib during the fit and draws during the reproductions and metrics:
+    # a second core's work
     with nullcontext() if a.no_plot else FigureProcess() as figure:
         motion = fit(demos, kind=a.kind, settings=settings, seed=a.seed, progress=not a.quiet, evaluate=False)
+        if figure is not None:            # it draws the field while the reproductions are computed here
+            figure.begin(motion, png, demos=demos)
         repro = None
         if motion.kind == "discrete":     # computed once: for the fit metrics and for the figure
             repro = reproductions(task_velocity(motion), demos.x, demos.t)
         if figure is not None:
-            figure.draw(motion, png, demos=demos, reproductions=repro)
+            figure.add_reproductions(repro)
         motion.metadata["metrics"] = jsonable(evaluate_fit(motion, demos, repro))
         save_model(out, motion)
         if figure is not None:

@@ -1,8 +1,10 @@
 """``learn fit``'s figure drawn in a process of its own, overlapping the fit on a second core.
 
-The process starts before the fit. It imports matplotlib while the fit runs, and draws
-(:func:`learn.plots.plot_motion`) while this process computes the fit's metrics and writes the model file. Only
-what is sent crosses over: the motion, the demos and the reproductions, pickled. They are numpy arrays and
+The process starts before the fit. It imports matplotlib while the fit runs. Given the fitted motion
+(:meth:`FigureProcess.begin`) it draws the field's streamlines (:class:`learn.plots.MotionFigure`, most of the
+figure's cost) while this process computes the reproductions; given those (``add_reproductions``) it
+finishes the figure while this process computes the metrics and writes the model file. Only what is sent
+crosses over: the motion, the demos and the reproductions, pickled. They are numpy arrays and
 dataclasses this process made itself; model files read from outside never go through pickle. If the process
 cannot start, cannot be sent the job, or fails, the figure is drawn here instead, so the result is the same
 figure, or the same error, as drawing it in place.
@@ -21,11 +23,12 @@ WAIT_S = 300.0      # a figure takes about a second; past this the process is ta
 
 
 class FigureProcess:
-    """``draw`` hands the job over (never blocks on the drawing); ``result`` waits for the PNG's path.
-    Use as a context manager: the process is always stopped."""
+    """``begin`` and ``add_reproductions`` hand the job over in two parts (neither blocks on the drawing);
+    ``result`` waits for the PNG's path. Use as a context manager: the process is always stopped."""
 
     def __init__(self) -> None:
         self._job: tuple | None = None
+        self._repro: tuple | None = None
         try:
             ctx = mp.get_context("spawn")      # never fork a process that may hold library threads
             self._conn, child = ctx.Pipe()
@@ -35,20 +38,25 @@ class FigureProcess:
         except OSError:
             self._proc = None
 
-    def draw(self, motion: LearnedMotion, path: str | Path, demos: Demos | None = None,
-             reproductions: Sequence[Any] | None = None) -> None:
-        self._job = (motion, Path(path), demos, reproductions)
-        if self._proc is None:
-            return
-        try:
-            self._conn.send(self._job)
-        except Exception:                      # a pipe gone, or something that does not pickle
-            self._stop()
+    def begin(self, motion: LearnedMotion, path: str | Path, demos: Demos | None = None) -> None:
+        """The figure of ``motion`` (and ``demos``) to ``path``: its field is drawn from now on."""
+        self._job, self._repro = (motion, Path(path), demos), None
+        self._send(self._job)
+
+    def add_reproductions(self, reproductions: Sequence[Any] | None) -> None:
+        """The reproductions to draw (None: computed from the demos' starts, as :func:`learn.plots.plot_motion`
+        does); the figure is finished from now on."""
+        if self._job is None:
+            raise RuntimeError("FigureProcess.add_reproductions before begin")
+        self._repro = (reproductions,)
+        self._send(self._repro)
 
     def result(self) -> Path:
-        """The figure's path, once it is written (drawn here if the process did not draw it)."""
+        """The figure's path once it is written (drawn here if the process did not draw it)."""
         if self._job is None:
-            raise RuntimeError("FigureProcess.result before draw")
+            raise RuntimeError("FigureProcess.result before begin")
+        if self._repro is None:
+            self.add_reproductions(None)
         if self._proc is not None:
             try:
                 if self._conn.poll(WAIT_S):
@@ -61,8 +69,16 @@ class FigureProcess:
             self._stop()
         from learn.plots import plot_motion
 
-        motion, path, demos, repro = self._job
-        return plot_motion(motion, path, demos=demos, reproductions=repro)
+        motion, path, demos = self._job
+        return plot_motion(motion, path, demos=demos, reproductions=self._repro[0])
+
+    def _send(self, message: tuple) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._conn.send(message)
+        except Exception:                      # a pipe gone, or something that does not pickle
+            self._stop()
 
     def _stop(self, drawn: bool = False) -> None:
         """Stop the process. Once it has sent the figure (``drawn``: the PNG is written and closed) it is ended
@@ -90,17 +106,27 @@ class FigureProcess:
 
 
 def _serve(conn: Any) -> None:
-    """The process: import matplotlib now (while the fit runs), then draw the one job it is sent."""
-    from learn.plots import plot_motion
+    """The process: import matplotlib now (while the fit runs), draw the field of the job it is sent, then
+    finish the figure with the reproductions it is sent next."""
+    from learn.plots import MotionFigure
 
     try:
         job = conn.recv()
+        if job is None:
+            return
+        motion, path, demos = job
+        try:
+            figure: MotionFigure | Exception = MotionFigure(motion, demos)
+        except Exception as e:                 # reported once the reproductions come, as the parent waits then
+            figure = e
+        follow = conn.recv()
     except EOFError:
         return
-    if job is None:
+    if follow is None:
         return
-    motion, path, demos, repro = job
     try:
-        conn.send((True, plot_motion(motion, path, demos=demos, reproductions=repro)))
+        if isinstance(figure, Exception):
+            raise figure
+        conn.send((True, figure.save(path, reproductions=follow[0])))
     except Exception as e:                     # drawn again in the parent, where the error shows as before
         conn.send((False, f"{type(e).__name__}: {e}"))

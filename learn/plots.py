@@ -42,69 +42,83 @@ def _view_box(motion: LearnedMotion, demos: Demos | None) -> tuple[np.ndarray, n
 def plot_motion(motion: LearnedMotion, path: str | Path, demos: Demos | None = None,
                 title: str | None = None, reproductions: Sequence[np.ndarray] | None = None) -> Path:
     """Draw ``motion`` (and ``demos`` if given) to ``path`` (PNG). Returns the path."""
-    f = task_velocity(motion)
-    k = motion.field.dim
-    lo, hi = _view_box(motion, demos)
-    gx, gy = np.linspace(lo[0], hi[0], GRID), np.linspace(lo[1], hi[1], GRID)
-    X, Y = np.meshgrid(gx, gy)
-    P = np.tile(np.asarray(motion.target_task, dtype=np.float64), (X.size, 1))
-    P[:, 0], P[:, 1] = X.ravel(), Y.ravel()
-    with np.errstate(all="ignore"):
-        V = f(P)
-    U, W = V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape)
-    speed = np.hypot(U, W)
+    return MotionFigure(motion, demos, title).save(path, reproductions)
 
-    fig = Figure(figsize=(6.0, 5.2), dpi=90, facecolor="black")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1, facecolor="black")
-    ax.streamplot(gx, gy, U, W, color=np.log1p(speed / max(float(np.nanmax(speed)), 1e-300) * 20), cmap="cividis",
-                  density=1.1, linewidth=0.7, arrowsize=0.7)
-    if demos is not None:
-        for i, x in enumerate(demos.x):
+
+class MotionFigure:
+    """:func:`plot_motion` in two halves: the field's streamlines and the demos when made (most of the cost),
+    the reproductions and the rest in :meth:`save`, so that a process can draw the field while the
+    reproductions are still being computed elsewhere. Either way the PNG is the same."""
+
+    def __init__(self, motion: LearnedMotion, demos: Demos | None = None, title: str | None = None):
+        self.motion, self.demos, self.title = motion, demos, title
+        self._f = f = task_velocity(motion)
+        self._lo, self._hi = lo, hi = _view_box(motion, demos)
+        gx, gy = np.linspace(lo[0], hi[0], GRID), np.linspace(lo[1], hi[1], GRID)
+        X, Y = np.meshgrid(gx, gy)
+        P = np.tile(np.asarray(motion.target_task, dtype=np.float64), (X.size, 1))
+        P[:, 0], P[:, 1] = X.ravel(), Y.ravel()
+        with np.errstate(all="ignore"):
+            V = f(P)
+        U, W = V[:, 0].reshape(X.shape), V[:, 1].reshape(X.shape)
+        speed = np.hypot(U, W)
+
+        self._fig = fig = Figure(figsize=(6.0, 5.2), dpi=90, facecolor="black")
+        FigureCanvasAgg(fig)
+        self._ax = ax = fig.add_subplot(1, 1, 1, facecolor="black")
+        ax.streamplot(gx, gy, U, W, color=np.log1p(speed / max(float(np.nanmax(speed)), 1e-300) * 20),
+                      cmap="cividis", density=1.1, linewidth=0.7, arrowsize=0.7)
+        for i, x in enumerate(demos.x if demos is not None else []):
             ax.plot(x[:, 0], x[:, 1], ":", color="white", lw=1.6, label="demonstrations" if i == 0 else None)
-        if reproductions is None:
+
+    def save(self, path: str | Path, reproductions: Sequence[np.ndarray] | None = None) -> Path:
+        """Add ``reproductions`` (None: computed here from the demos' starts) and the labels; write the PNG."""
+        motion, demos, ax, fig, (lo, hi) = self.motion, self.demos, self._ax, self._fig, (self._lo, self._hi)
+        k = motion.field.dim
+        if demos is not None and reproductions is None:
             if motion.kind == "discrete":
                 ts = demos.t
             else:  # periodic: twice each demo's duration, to show it settling on the cycle
                 ts = [np.linspace(t[0], t[0] + 2 * (t[-1] - t[0]), 2 * len(t)) for t in demos.t]
             with np.errstate(all="ignore"):
-                reproductions = reproduce_all(f, ts, [x[0] for x in demos.x])
-    for i, xh in enumerate(reproductions or []):
-        ax.plot(xh[:, 0], xh[:, 1], "-", color="red", lw=1.4, label="reproductions" if i == 0 else None)
-    if motion.kind == "discrete":
-        ax.plot([motion.target_task[0]], [motion.target_task[1]], "o", color="white", ms=6, mec="black", label="target")
-    else:
-        from learn.fitting import learned_cycle
-        cycle, _ = learned_cycle(motion)
-        c = np.vstack([cycle, cycle[:1]])
-        ax.plot(c[:, 0], c[:, 1], "-", color="yellow", lw=2.0, label="learned cycle")
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
-    units = motion.metadata.get("units") or ""
-    frame = " (task frame)" if motion.frame is not None else ""
-    slice_note = f", slice through the target of a {k}-D field" if k > 2 else ""
-    ax.set_xlabel(f"x1 [{units}]{frame}", color="white")
-    ax.set_ylabel(f"x2 [{units}]", color="white")
-    ax.tick_params(colors="white")
-    for s in ax.spines.values():
-        s.set_color("gray")
-    name = title or str(motion.metadata.get("task") or motion.metadata.get("source") or "")
-    plane = (demos.meta.get("plane") if demos is not None else None) or \
-        (motion.metadata.get("demos_meta") or {}).get("plane")
-    if plane:
-        name += f" [{plane}]"
-    ax.set_title(f"{name} — {motion.kind}{slice_note}", color="white", fontsize=10)
-    # the legend in a row under the plot: loc="best" searched every streamline for a free spot (0.6 s
-    # of a 4 s `learn fit`) and still covered the field
-    leg = fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, facecolor="black",
-                     edgecolor="gray")
-    for t in leg.get_texts():
-        t.set_color("white")
-    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
-    path = Path(path)
-    fig.savefig(path, facecolor="black")
-    return path
+                reproductions = reproduce_all(self._f, ts, [x[0] for x in demos.x])
+        for i, xh in enumerate(reproductions or []):
+            ax.plot(xh[:, 0], xh[:, 1], "-", color="red", lw=1.4, label="reproductions" if i == 0 else None)
+        if motion.kind == "discrete":
+            ax.plot([motion.target_task[0]], [motion.target_task[1]], "o", color="white", ms=6, mec="black",
+                    label="target")
+        else:
+            from learn.fitting import learned_cycle
+            cycle, _ = learned_cycle(motion)
+            c = np.vstack([cycle, cycle[:1]])
+            ax.plot(c[:, 0], c[:, 1], "-", color="yellow", lw=2.0, label="learned cycle")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        units = motion.metadata.get("units") or ""
+        frame = " (task frame)" if motion.frame is not None else ""
+        slice_note = f", slice through the target of a {k}-D field" if k > 2 else ""
+        ax.set_xlabel(f"x1 [{units}]{frame}", color="white")
+        ax.set_ylabel(f"x2 [{units}]", color="white")
+        ax.tick_params(colors="white")
+        for s in ax.spines.values():
+            s.set_color("gray")
+        name = self.title or str(motion.metadata.get("task") or motion.metadata.get("source") or "")
+        plane = (demos.meta.get("plane") if demos is not None else None) or \
+            (motion.metadata.get("demos_meta") or {}).get("plane")
+        if plane:
+            name += f" [{plane}]"
+        ax.set_title(f"{name} — {motion.kind}{slice_note}", color="white", fontsize=10)
+        # the legend in a row under the plot: loc="best" searched every streamline for a free spot (0.6 s
+        # of a 4 s `learn fit`) and still covered the field
+        leg = fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, facecolor="black",
+                         edgecolor="gray")
+        for t in leg.get_texts():
+            t.set_color("white")
+        fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
+        path = Path(path)
+        fig.savefig(path, facecolor="black")
+        return path
 
 
-__all__ = ["plot_motion"]
+__all__ = ["MotionFigure", "plot_motion"]

@@ -28,11 +28,21 @@ def test_the_process_draws_the_same_png_as_in_place_and_falls_back_when_it_canno
     motion, demos, repro = _fitted()
     here = plot_motion(motion, tmp_path / "here.png", demos=demos, reproductions=repro)
     with FigureProcess() as figure:
-        figure.draw(motion, tmp_path / "there.png", demos=demos, reproductions=repro)
+        figure.begin(motion, tmp_path / "there.png", demos=demos)
+        figure.add_reproductions(repro)
         there = figure.result()
     assert there == tmp_path / "there.png" and there.read_bytes() == here.read_bytes()
 
     unpicklable = dataclasses.replace(motion, metadata={**motion.metadata, "hook": lambda: None})
     with FigureProcess() as figure:
-        figure.draw(unpicklable, tmp_path / "fallback.png", demos=demos, reproductions=repro)
+        figure.begin(unpicklable, tmp_path / "fallback.png", demos=demos)
+        figure.add_reproductions(repro)
+        assert figure.result().read_bytes() == here.read_bytes()
+
+
+def test_without_reproductions_the_process_computes_them_as_plot_motion_does(tmp_path):
+    motion, demos, _ = _fitted()
+    here = plot_motion(motion, tmp_path / "here.png", demos=demos)
+    with FigureProcess() as figure:
+        figure.begin(motion, tmp_path / "there.png", demos=demos)
         assert figure.result().read_bytes() == here.read_bytes()
