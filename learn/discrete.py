@@ -60,10 +60,7 @@ try:
 except ImportError:                                  # no C compiler where it was installed: the numpy path
     PointQuery = None
 
-COMPILED_QUERY = PointQuery is not None   # whether velocity_point runs compiled
-# batches up to this many points run compiled too: numpy's ~80 µs a call beats the C's ~8 µs a point
-# (460 units) beyond ~18 points (tight loop, 2-D: N = 7 104 → 54 µs, N = 21 150 → 161 µs)
-COMPILED_BATCH_MAX = 16
+COMPILED_QUERY = PointQuery is not None   # whether velocity_point and velocity run compiled
 _TINY = float(np.finfo(np.float64).tiny)
 
 
@@ -285,7 +282,7 @@ class DiscreteField:
         z = self._check(z)
         if z.shape[0] == 1:
             return self.velocity_one(z[0])[None]
-        if self.compiled and z.shape[0] <= COMPILED_BATCH_MAX:
+        if self.compiled:           # ~2 µs a point (460 units), numpy 2.5–10 µs a point at every batch size
             out = np.empty_like(z, order="C")
             self._point.many(np.ascontiguousarray(z), out)
             return out
@@ -414,7 +411,7 @@ def _masked_error(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targe
     """Σ|x̂_k − target_k|² over ``mask`` (K, n) of RK4 rollouts (K steps h (K, n)) from ``starts`` (n, d)."""
     from learn.rollout import rk4
 
-    r = (rk4(field._velocity, starts, h)[1:] - targets) * mask[..., None]
+    r = (rk4(field.velocity, starts, h)[1:] - targets) * mask[..., None]
     return float((r * r).sum())
 
 
@@ -466,9 +463,9 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
         A = ((v[1:d + 1] - v[d + 1:]) / (2 * eps)).transpose(1, 2, 0)   # ∂ż/∂x (n, d, d), central differences
         B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
         S = S + h[k][:, None, None] * (A @ S + B)
-        k2 = field._velocity(x + 0.5 * hk * k1)
-        k3 = field._velocity(x + 0.5 * hk * k2)
-        k4 = field._velocity(x + hk * k3)
+        k2 = field.velocity(x + 0.5 * hk * k1)
+        k3 = field.velocity(x + 0.5 * hk * k2)
+        k4 = field.velocity(x + hk * k3)
         x = x + hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         m = mask[k]
         r = (x - targets[k]) * m[:, None]

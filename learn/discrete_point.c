@@ -1,5 +1,6 @@
 /* The discrete field's velocity at one point, compiled: learn._discrete_point.PointQuery; query(z) for one point,
- * query.many(z, out) for a small batch, point by point.
+ * query.many(z, out) for a batch, point by point (faster than numpy's batch at every size: ~2 us a point at 460
+ * units, the loops over units vectorised).
  *
  * The same arithmetic as DiscreteField.velocity_point_numpy in learn/discrete.py (the module docstring has the
  * equations), on the same three matrices that DiscreteField.__init__ builds, so the two agree to round-off
@@ -14,13 +15,16 @@
  * woken up, where each numpy call costs ~10 us before any arithmetic; here the whole query is one call.
  *
  * IEEE arithmetic throughout (no -ffast-math): a NaN or infinite input gives a non-finite output, which the callers
- * check, exactly as the numpy path does. The object is immutable: the matrices are copied in at construction.
+ * check, exactly as the numpy path does. exp is evaluated inline (exp_nonpositive, within 2 ulp of libm's) so that
+ * its loop vectorises; sums over units are taken in blocks and four partial sums, so the result differs from
+ * numpy's in the last digits only. The object is immutable: the matrices are copied in at construction.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <float.h>
 #include <math.h>
 #include <stddef.h>
+#include <stdint.h>
 #include <string.h>
 
 enum { C_K, C_DELTA, C_TAU, C_GAMMA, C_KAPPA, C_RHO, C_ETA, C_N0, C_R, N_CONSTANTS };
@@ -28,9 +32,9 @@ enum { C_K, C_DELTA, C_TAU, C_GAMMA, C_KAPPA, C_RHO, C_ETA, C_N0, C_R, N_CONSTAN
 typedef struct {
     PyObject_HEAD
     Py_ssize_t d, D, F;   /* dimension, RBF units, cosine features */
-    double *P;            /* (D + 2F) x (2d + 2), row-major */
-    double *Wsum;         /* D x (d + 1): [W 1] */
-    double *Q;            /* 2F x (1 + d) */
+    double *P;            /* P^T: (2d + 2) x (D + 2F), one row per entry of [z, r^2, 1, u] */
+    double *Wsum;         /* [W 1]^T: (d + 1) x D */
+    double *Q;            /* Q^T: (1 + d) x 2F */
     double *ft0;          /* d: W^T phi(0) */
     double c[N_CONSTANTS];
     vectorcallfunc vectorcall;
@@ -38,17 +42,21 @@ typedef struct {
 
 static double softplus(double x) { return x > 0 ? x + log1p(exp(-x)) : log1p(exp(x)); }
 
-/* A float64 buffer of exactly n doubles, copied into a new allocation; NULL with an exception set otherwise. */
-static double *copy_doubles(PyObject *obj, Py_ssize_t n, const char *name) {
+/* A row-major rows x cols float64 buffer, copied transposed (cols x rows) into a new allocation; NULL with an
+ * exception set otherwise. */
+static double *copy_transposed(PyObject *obj, Py_ssize_t rows, Py_ssize_t cols, const char *name) {
     Py_buffer view;
     if (PyObject_GetBuffer(obj, &view, PyBUF_SIMPLE) < 0) return NULL;
     double *out = NULL;
+    const Py_ssize_t n = rows * cols;
     if (view.len != n * (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "PointQuery: %s has %zd bytes, expected %zd doubles", name, view.len, n);
     } else if ((out = PyMem_Malloc(n * sizeof(double))) == NULL) {
         PyErr_NoMemory();
     } else {
-        memcpy(out, view.buf, n * sizeof(double));
+        const double *in = view.buf;
+        for (Py_ssize_t i = 0; i < rows; i++)
+            for (Py_ssize_t j = 0; j < cols; j++) out[j * rows + i] = in[i * cols + j];
     }
     PyBuffer_Release(&view);
     return out;
@@ -93,19 +101,77 @@ static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
     }
     Py_DECREF(seq);
     self->d = d, self->D = D, self->F = F;
-    if (!(self->P = copy_doubles(P, (D + 2 * F) * (2 * d + 2), "P")) ||
-        !(self->Wsum = copy_doubles(Wsum, D * (d + 1), "Wsum")) ||
-        !(self->Q = copy_doubles(Q, 2 * F * (1 + d), "Q")) ||
-        !(self->ft0 = copy_doubles(ft0, d, "ft0")))
+    if (!(self->P = copy_transposed(P, D + 2 * F, 2 * d + 2, "P")) ||
+        !(self->Wsum = copy_transposed(Wsum, D, d + 1, "Wsum")) ||
+        !(self->Q = copy_transposed(Q, 2 * F, 1 + d, "Q")) ||
+        !(self->ft0 = copy_transposed(ft0, d, 1, "ft0")))
         return -1;
     return 0;
 }
 
-/* z' at the normalised point z[0..d) into out[0..d): the whole model, no Python objects (callable without the GIL). */
+/* exp(x) for x <= 0 (x > 0 is taken as 0: e_j is <= 0 up to round-off), 0 below -700, NaN for NaN; within
+ * 2 ulp of libm's exp. No branches and no calls, so a loop of it vectorises: x = n ln2 + t, |t| <= ln2/2,
+ * exp(t) by its Taylor series to t^13 (remainder < 5e-18 relative), 2^n added to the exponent bits. */
+static inline double exp_nonpositive(double x) {
+    const double shift = 6755399441055744.0;            /* 1.5 * 2^52: x * log2(e) + shift rounds to n in its low bits */
+    const double xc = x < -700.0 ? -700.0 : (x > 0.0 ? 0.0 : x);
+    const double tn = xc * 1.4426950408889634 + shift, n = tn - shift;
+    const double t = (xc - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;   /* ln2 hi + lo */
+    double p = 1.0 / 6227020800.0;
+    p = p * t + 1.0 / 479001600.0;
+    p = p * t + 1.0 / 39916800.0;
+    p = p * t + 1.0 / 3628800.0;
+    p = p * t + 1.0 / 362880.0;
+    p = p * t + 1.0 / 40320.0;
+    p = p * t + 1.0 / 5040.0;
+    p = p * t + 1.0 / 720.0;
+    p = p * t + 1.0 / 120.0;
+    p = p * t + 1.0 / 24.0;
+    p = p * t + 1.0 / 6.0;
+    p = p * t + 0.5;
+    p = p * t + 1.0;
+    p = p * t + 1.0;
+    uint64_t pb, nb;
+    memcpy(&pb, &p, sizeof pb);
+    memcpy(&nb, &tn, sizeof nb);
+    pb += (nb - UINT64_C(0x4338000000000000)) << 52;    /* n in [-1010, 0]: p 2^n stays a normal number */
+    memcpy(&p, &pb, sizeof p);
+    return x != x ? x : (x < -700.0 ? 0.0 : p);
+}
+
+enum { BLOCK = 128 };    /* units per pass: their e_j on the stack (callable from many threads at once) */
+
+/* rows [j0, j0 + nb) of P [z, r^2, 1, u] into e: one pass per column, each a loop over units */
+static inline void unit_layer(const PointQuery *self, const double *vec, Py_ssize_t j0, Py_ssize_t nb, double *e) {
+    const Py_ssize_t M = self->D + 2 * self->F, ncol = 2 * self->d + 2;
+    for (Py_ssize_t jj = 0; jj < nb; jj++) e[jj] = 0.0;
+    for (Py_ssize_t k = 0; k < ncol; k++) {
+        const double *col = self->P + k * M + j0, v = vec[k];
+        for (Py_ssize_t jj = 0; jj < nb; jj++) e[jj] += col[jj] * v;
+    }
+}
+
+/* sum over jj < nb of w[jj] x[jj], in four interleaved partial sums */
+static inline double dot(const double *w, const double *x, Py_ssize_t nb) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    Py_ssize_t jj = 0;
+    for (; jj + 4 <= nb; jj += 4) s0 += w[jj] * x[jj], s1 += w[jj + 1] * x[jj + 1], s2 += w[jj + 2] * x[jj + 2],
+                                 s3 += w[jj + 3] * x[jj + 3];
+    for (; jj < nb; jj++) s0 += w[jj] * x[jj];
+    return (s0 + s1) + (s2 + s3);
+}
+
+/* z' at the normalised point z[0..d) into out[0..d): the whole model, no Python objects (callable without the GIL).
+ * Compiled once per instruction set where the compiler can (AVX-512, AVX2, baseline), chosen when loaded. */
+#if defined(__x86_64__) && defined(__GNUC__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+__attribute__((target_clones("avx512f", "avx2", "default")))
+#endif
+#endif
 static void velocity_at(const PointQuery *self, const double *z, double *out) {
-    const Py_ssize_t d = self->d, D = self->D, F = self->F, ncol = 2 * d + 2;
+    const Py_ssize_t d = self->d, D = self->D, F = self->F;
     const double *c = self->c;
-    double ft[64], gu[64], grad[64], vec[2 * 64 + 2];   /* d <= 64: checked at construction */
+    double ft[65], gu[65], grad[64], vec[2 * 64 + 2], e[BLOCK];   /* d <= 64: checked at construction */
     double rr = 0.0;
     for (Py_ssize_t i = 0; i < d; i++) rr += z[i] * z[i];
     const double r = sqrt(rr);
@@ -115,22 +181,21 @@ static void velocity_at(const PointQuery *self, const double *z, double *out) {
     }
     for (Py_ssize_t i = 0; i < d; i++) vec[i] = z[i], vec[d + 2 + i] = z[i] / r;    /* [z, r^2, 1, u] */
     vec[d] = rr, vec[d + 1] = 1.0;
-    double sum_phi = 0.0, pre = 0.0;
-    for (Py_ssize_t i = 0; i < d; i++) ft[i] = 0.0, gu[i] = 0.0;
-    for (Py_ssize_t j = 0; j < D + 2 * F; j++) {        /* one row of P at a time: no scratch */
-        const double *row = self->P + j * ncol;
-        double e = 0.0;
-        for (Py_ssize_t k = 0; k < ncol; k++) e += row[k] * vec[k];
-        if (j < D) {                                    /* [W 1]^T phi */
-            const double phi = exp(e), *w = self->Wsum + j * (d + 1);
-            for (Py_ssize_t i = 0; i < d; i++) ft[i] += phi * w[i];
-            sum_phi += phi * w[d];
-        } else {                                        /* Q^T cos([arg; arg - pi/2]) */
-            const double ck = cos(e), *q = self->Q + (j - D) * (1 + d);
-            pre += ck * q[0];
-            for (Py_ssize_t i = 0; i < d; i++) gu[i] += ck * q[1 + i];
-        }
+    for (Py_ssize_t i = 0; i <= d; i++) ft[i] = 0.0, gu[i] = 0.0;
+    for (Py_ssize_t j0 = 0; j0 < D; j0 += BLOCK) {      /* [W 1]^T phi: ft[0..d) and sum phi in ft[d] */
+        const Py_ssize_t nb = D - j0 < BLOCK ? D - j0 : BLOCK;
+        unit_layer(self, vec, j0, nb, e);
+        for (Py_ssize_t jj = 0; jj < nb; jj++) e[jj] = exp_nonpositive(e[jj]);
+        for (Py_ssize_t i = 0; i <= d; i++) ft[i] += dot(self->Wsum + i * D + j0, e, nb);
     }
+    for (Py_ssize_t j0 = D; j0 < D + 2 * F; j0 += BLOCK) {   /* Q^T cos([arg; arg - pi/2]): pre in gu[d] */
+        const Py_ssize_t nb = D + 2 * F - j0 < BLOCK ? D + 2 * F - j0 : BLOCK;
+        unit_layer(self, vec, j0, nb, e);
+        for (Py_ssize_t jj = 0; jj < nb; jj++) e[jj] = cos(e[jj]);
+        gu[d] += dot(self->Q + (j0 - D), e, nb);
+        for (Py_ssize_t i = 0; i < d; i++) gu[i] += dot(self->Q + (i + 1) * 2 * F + (j0 - D), e, nb);
+    }
+    const double sum_phi = ft[d], pre = gu[d];
     double gu_u = 0.0;
     for (Py_ssize_t i = 0; i < d; i++) gu_u += gu[i] * z[i];
     gu_u /= rr;

@@ -102,9 +102,10 @@ def test_the_serving_path_in_world_coordinates_is_the_batch_velocity(framed):
         motion.velocity_point((0.1, 0.2))
 
 
-def test_small_batches_run_compiled_and_agree_with_numpy():
+@pytest.mark.parametrize("n", [3, 16, 300])
+def test_batches_run_compiled_and_agree_with_numpy(n):
     field = _field(2, 9, units=200)
-    z = _points(2, discrete.COMPILED_BATCH_MAX, 10)
+    z = _points(2, n, 10)
     tol = 1e-11 * np.abs(field._velocity(z)).max(1, keepdims=True) + 1e-14 * np.abs(field.arrays["W"]).sum()
     assert np.all(np.abs(field.velocity(z) - field._velocity(z)) <= tol)
     assert np.all(np.abs(field.velocity(z[::2]) - field._velocity(z[::2])) <= tol[::2])     # not contiguous
