@@ -453,16 +453,16 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
     rows: list[np.ndarray] = []
     res: list[np.ndarray] = []
     err, eps = 0.0, 1e-6
-    shifts = np.concatenate([np.zeros((1, d)), eps * np.eye(d), -eps * np.eye(d)])[:, None, :]   # 0, +εe_j, −εe_j
+    shifts = np.concatenate([eps * np.eye(d), -eps * np.eye(d)])[:, None, :]   # +εe_j, −εe_j
+    B = np.empty((n, d, D, d))
     for k in range(len(h)):
         hk = h[k][:, None]
-        # ż at x and at x ± εe_j in one batch (the field's cost is mostly per call at a few dozen points)
-        v, dphi, M = field._velocity((x[None] + shifts).reshape(-1, d), with_dW=True)
-        v = v.reshape(2 * d + 1, n, d)
-        k1, dphi, M = v[0], dphi[:n], M[:n]
-        A = ((v[1:d + 1] - v[d + 1:]) / (2 * eps)).transpose(1, 2, 0)   # ∂ż/∂x (n, d, d), central differences
-        B = (M[:, :, None, :] * dphi[:, None, :, None]).reshape(n, d, D * d)
-        S = S + h[k][:, None, None] * (A @ S + B)
+        k1, dphi, M = field._velocity(x, with_dW=True)
+        v = field.velocity((x[None] + shifts).reshape(-1, d)).reshape(2 * d, n, d)     # ż at x ± εe_j, in one batch
+        A = ((v[:d] - v[d:]) / (2 * eps)).transpose(1, 2, 0)    # ∂ż/∂x (n, d, d), central differences
+        for l in range(d):                                      # ∂ż_i/∂W[j, l] = (φ_j − φ_j(0)) M[i, l]
+            np.multiply(M[:, :, None, l], dphi[:, None, :], out=B[..., l])
+        S = S + h[k][:, None, None] * (A @ S + B.reshape(n, d, D * d))
         k2 = field.velocity(x + 0.5 * hk * k1)
         k3 = field.velocity(x + 0.5 * hk * k2)
         k4 = field.velocity(x + hk * k3)
