@@ -359,7 +359,7 @@ def run_fit_time(shapes: Sequence[str] | None = None, out_dir: str | Path = "ben
                       (("process start → model file", "to_model_s"), ("whole command (figure, table)", "command_s"),
                        ("whole command, CPU (user + system)", "command_cpu_s"),
                        ("training (wall)", "train_s"), ("training (CPU)", "train_cpu_s")))
-          + f"\n\nGoal: model file ≤ 5 s, training ≤ 3 s (median). Load average at the end {result['machine']['load']}.")
+          + f"\n\nGoals (medians): the whole command ≤ 2.5 s, the model file ≤ 5 s, training ≤ 3 s. Load average at the end {result['machine']['load']}.")
     _write(out_dir, "fit_time", result, md)
     return result
 
