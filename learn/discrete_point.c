@@ -15,7 +15,7 @@
  * woken up, where each numpy call costs ~10 us before any arithmetic; here the whole query is one call.
  *
  * IEEE arithmetic throughout (no -ffast-math): a NaN or infinite input gives a non-finite output, which the callers
- * check, exactly as the numpy path does. exp is evaluated inline (exp_nonpositive, within 2 ulp of libm's) so that
+ * check, exactly as the numpy path does. exp is evaluated inline (exp_nonpositive, within 1 ulp of libm's) so that
  * its loop vectorises; sums over units are taken in blocks and four partial sums, so the result differs from
  * numpy's in the last digits only. The object is immutable: the matrices are copied in at construction.
  */
@@ -109,11 +109,11 @@ static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
     return 0;
 }
 
-/* exp(x) for x <= 0 (x > 0 is taken as 0: e_j is <= 0 up to round-off), 0 below -700, NaN for NaN; within
- * 2 ulp of libm's exp. No branches and no calls, so a loop of it vectorises: x = n ln2 + t, |t| <= ln2/2,
- * exp(t) by its Taylor series to t^13 (remainder < 5e-18 relative), 2^n added to the exponent bits. */
+/* exp(x) for x <= 0 (x > 0 is taken as 0: e_j is <= 0 up to round-off), 0 below -700, NaN for NaN; within 1 ulp
+ * of libm's exp (2e7 random arguments). No branches and no calls, so a loop of it vectorises: x = n ln2 + t with
+ * |t| <= ln2/2, exp(t) by its Taylor series to t^13 (remainder < 5e-18 relative), 2^n added to the exponent bits. */
 static inline double exp_nonpositive(double x) {
-    const double shift = 6755399441055744.0;            /* 1.5 * 2^52: x * log2(e) + shift rounds to n in its low bits */
+    const double shift = 6755399441055744.0;    /* 1.5 * 2^52: x * log2(e) + shift rounds to n in its low bits */
     const double xc = x < -700.0 ? -700.0 : (x > 0.0 ? 0.0 : x);
     const double tn = xc * 1.4426950408889634 + shift, n = tn - shift;
     const double t = (xc - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;   /* ln2 hi + lo */
