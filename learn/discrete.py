@@ -417,8 +417,8 @@ def _masked_error(field: DiscreteField, starts: np.ndarray, h: np.ndarray, targe
 
 class _NormalEquations:
     """Σ JᵀJ and Σ Jᵀr of row blocks of a Jacobian J, summed on one worker thread while the caller makes the
-    next blocks. BLAS releases the GIL, so on a second core the products (40 % of a rollout's sensitivities
-    done inline) overlap the rollout; one worker adds the blocks in the order they were given."""
+    next blocks. BLAS releases the GIL, so on a second core the products overlap the rollout; the one worker
+    adds the blocks in the order they were given (the sums do not depend on the timing)."""
 
     def __init__(self, pool: ThreadPoolExecutor, width: int):
         self._pool, self._pending = pool, []
