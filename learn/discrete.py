@@ -4,7 +4,9 @@ Coordinates are normalised: target at the origin, data in about [-1, 1]; time is
 With ``r = |z|``, ``u = z / r`` and the saturation ``S(r) = 1/√(1 + r²/R²)``::
 
     φ_j(z) = exp(−|z − c_j|² / 2σ_j²)                   RBF units centred on demo samples c_j
-    f̃(z)   = Wᵀ (φ(z) − φ(0)) − k S(r) z                proposal network; f̃(0) = 0       (hole 2)
+    f̃(z)   = Wᵀ (φ(z) − ψ(z) φ(0)) − k S(r) z           proposal network; f̃(0) = 0       (hole 2)
+    ψ(z)   = exp(−|z|² / 2L²)                            the offset's reach: local to the target, so far from
+                                                         the units and the target f̃ is the linear prior alone
     G(u)   = softplus(aᵀ cos(Ω u + b)),  V = (G(u) + δ) r²    Lyapunov shape on the direction u
     s      = ∇V · f̃,   τ = τ₀ |∇V| |f̃|                  (the switch's softness, scale-free)
     n(s)   = (1 + γ) τ softplus(s / τ)                   ≈ (1 + γ) max(s, 0)
@@ -30,7 +32,7 @@ level sets of V are scaled copies of one star-shaped surface.
 Speed is bounded on bounded sets and grows at most like ``k R + Σ|W| + κ(1 + η) R`` far away.
 
 Fitting (``fit_discrete``), all closed form or full-batch quasi-Newton:
-1. W by ridge regression (a few λ) of the demo velocities plus ``k S(r) z`` on φ (k from a
+1. W by ridge regression (a few λ) of the demo velocities plus ``k S(r) z`` on φ − ψ φ(0) (k from a
    least-squares linear fit, floored), with "pull-back" samples: demo points displaced across the motion by
    ``aug`` whose target velocity steers back with gain ``pull`` (a tube that contracts onto the demos);
 2. a by L-BFGS (analytic gradient) on ``mean max(cos(∇V, v) + m, 0)² + λ|a|²``: the level sets of V
@@ -88,6 +90,8 @@ class DiscreteConfig:
     rho: float = 0.1              # ρ: width of the floor at the target
     eta: float = 1.0              # η: floor away from the demos ...
     n0: float = 0.3               # ... where Σφ ≪ N₀
+    offset_width: float = 0.3     # L: the offset W^T φ(0) that pins f̃(0) = 0 fades as ψ = exp(−|z|²/2L²)
+                                  # (inf: it acts everywhere, as in model files written before the key existed)
     polish: int = 3               # Gauss-Newton steps of W on the RK4 reproductions' position error ...
     polish_alpha: float = 10.0    # ... plus this weight × the ridge objective of step 1
     polish_stride: int = 8        # ... reproductions compared with every polish_stride-th demo sample
@@ -98,6 +102,8 @@ class DiscreteConfig:
         d = asdict(self)
         for k in ("g_bandwidths", "centres", "sigmas", "ridges"):
             d[k] = list(d[k])
+        if math.isinf(d["offset_width"]):
+            d["offset_width"] = None            # JSON has no infinity
         return d
 
     @classmethod
@@ -106,6 +112,8 @@ class DiscreteConfig:
         if unknown:
             raise ValueError(f"discrete model config: unknown keys {sorted(unknown)}")
         d = dict(d)
+        if d.get("offset_width", None) is None:     # absent (older model files) or written as None: everywhere
+            d["offset_width"] = math.inf
         for k, typ in (("g_bandwidths", float), ("centres", int), ("sigmas", float), ("ridges", float)):
             if k in d:
                 d[k] = tuple(typ(x) for x in d[k])
@@ -148,12 +156,13 @@ class DiscreteField:
         self._cc = (self._C * self._C).sum(1)
         self._isig = 1.0 / (2.0 * A["S"] ** 2)              # per unit
         self._phi0 = np.exp(-self._cc * self._isig)
+        self._offset_rate = 0.0 if math.isinf(c.offset_width) else 1.0 / (2.0 * c.offset_width ** 2)   # ψ = exp(−r² rate)
         self._aOm = self._a[:, None] * self._Om           # (Dg, d): ∇_u a = (a ⊙ χ')ᵀ Ω
         self._cc1 = self._cc * self._isig                  # the batch path: e = z C2 − cc1 − |z|² isig
         self._C2 = ((2.0 * self._isig)[:, None] * self._C).T.copy()
         # one point (the serving path): three products give every unit layer, the d-vectors are plain floats
         #   [e; arg; arg − π/2] = P · [z, r², 1, u]     e_j = −|z − c_j|²/2σ_j², arg = Ω u + b, cos(arg − π/2) = sin(arg)
-        #   [Wᵀ(φ − φ(0)); Σφ]  = [W 1]ᵀ φ − [Wᵀφ(0); 0]
+        #   [Wᵀ(φ − ψ φ(0)); Σφ] = [W 1]ᵀ φ − [ψ Wᵀφ(0); 0]
         #   [aᵀ cos(arg); −∇_u a] = Q · cos([arg; arg − π/2])
         D, F = len(self._C), len(self._b)
         self._D = D
@@ -174,7 +183,8 @@ class DiscreteField:
         if self.compiled:
             self._point = PointQuery(d, D, F, self._P.tobytes(), self._Wsum.tobytes(), self._Q.tobytes(),
                                      np.asarray(self._ft0).tobytes(),
-                                     (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R))
+                                     (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R,
+                                      self._offset_rate))
 
     @classmethod
     def from_arrays(cls, config: dict, arrays: dict[str, np.ndarray]) -> "DiscreteField":
@@ -193,9 +203,13 @@ class DiscreteField:
         np.minimum(e, 0.0, out=e)
         return np.exp(e, out=e)
 
+    def _offset(self, rr: np.ndarray) -> np.ndarray:
+        """ψ(z) = exp(−|z|²/2L²) (N,): how much of φ(0) the proposal subtracts at z (1 at the target)."""
+        return np.exp(-rr * self._offset_rate)
+
     def _proposal(self, z: np.ndarray, phi: np.ndarray, rr: np.ndarray) -> np.ndarray:
         sat = 1.0 / np.sqrt(1.0 + rr / self.cfg.R ** 2)
-        return (phi - self._phi0) @ self._W - (self.cfg.k * sat)[:, None] * z
+        return (phi - self._offset(rr)[:, None] * self._phi0) @ self._W - (self.cfg.k * sat)[:, None] * z
 
     def _V_grad(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """V (N,), ∇V (N, d), r² (N,)."""
@@ -229,7 +243,7 @@ class DiscreteField:
             return zdot
         dn = (1.0 + c.gamma) * _sigmoid(s / tau)
         M = np.eye(self.dim)[None] - (dn / gg)[:, None, None] * gV[:, :, None] * gV[:, None, :]
-        return zdot, phi - self._phi0, M
+        return zdot, phi - self._offset(rr)[:, None] * self._phi0, M
 
     def velocity_point(self, z: Sequence[float]) -> tuple[float, ...]:
         """``_velocity`` for one point given and returned as plain floats: the serving path. It runs compiled
@@ -257,7 +271,8 @@ class DiscreteField:
         sat = 1.0 / math.sqrt(1.0 + rr / c.R ** 2)
         lin = c.k * sat
         grad = [2.0 * k * x - sg * (g - gu_u * x) for x, g in zip(zl, gu)]
-        ft = [f - f0 - lin * x for f, f0, x in zip(ft, self._ft0, zl)]
+        psi = math.exp(-rr * self._offset_rate)
+        ft = [f - psi * f0 - lin * x for f, f0, x in zip(ft, self._ft0, zl)]
         gg = sum(map(mul, grad, grad)) + _TINY
         s = sum(map(mul, grad, ft))
         tau = c.tau * math.sqrt(gg) * math.hypot(*ft) + _TINY
@@ -346,7 +361,7 @@ def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray
     for i in range(0, len(Xa), block):
         x, y = Xa[i:i + block], Ya[i:i + block]
         P = field._units(x)
-        P -= field._phi0
+        P -= field._offset((x * x).sum(1))[:, None] * field._phi0
         sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / R ** 2)
         PtP += P.T @ P
         PtY += P.T @ (y + (k * sat)[:, None] * x)

@@ -10,9 +10,10 @@
  *     phi = exp(e),  [W^T phi; sum phi] = [W 1]^T phi
  *     [a^T cos(arg); -grad_u a] = Q^T cos([arg; arg - pi/2])
  *
- * followed by the proposal f~ = W^T (phi - phi(0)) - k S(r) z, the gradient of V = (G(u) + delta) r^2 and the
- * projection z' = f~ - (n(s) + beta) grad V / |grad V|^2. Why in C: at 1 kHz a query runs on a CPU that has just
- * woken up, where each numpy call costs ~10 us before any arithmetic; here the whole query is one call.
+ * followed by the proposal f~ = W^T (phi - psi phi(0)) - k S(r) z with psi = exp(-r^2 / 2L^2), the gradient of
+ * V = (G(u) + delta) r^2 and the projection z' = f~ - (n(s) + beta) grad V / |grad V|^2. Why in C: at 1 kHz a
+ * query runs on a CPU that has just woken up, where each numpy call costs ~10 us before any arithmetic; here the
+ * whole query is one call.
  *
  * IEEE arithmetic throughout (no -ffast-math): a NaN or infinite input gives a non-finite output, which the callers
  * check, exactly as the numpy path does. exp is evaluated inline (exp_nonpositive, within 1 ulp of libm's) so that
@@ -27,7 +28,7 @@
 #include <stdint.h>
 #include <string.h>
 
-enum { C_K, C_DELTA, C_TAU, C_GAMMA, C_KAPPA, C_RHO, C_ETA, C_N0, C_R, N_CONSTANTS };
+enum { C_K, C_DELTA, C_TAU, C_GAMMA, C_KAPPA, C_RHO, C_ETA, C_N0, C_R, C_OFFSET_RATE, N_CONSTANTS };
 
 typedef struct {
     PyObject_HEAD
@@ -87,7 +88,7 @@ static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
     PyObject *seq = PySequence_Fast(constants, "PointQuery: constants must be a sequence of floats");
     if (seq == NULL) return -1;
     if (PySequence_Fast_GET_SIZE(seq) != N_CONSTANTS) {
-        PyErr_Format(PyExc_ValueError, "PointQuery: %d constants expected (k, delta, tau, gamma, kappa, rho, eta, n0, R)",
+        PyErr_Format(PyExc_ValueError, "PointQuery: %d constants expected (k, delta, tau, gamma, kappa, rho, eta, n0, R, offset rate)",
                      N_CONSTANTS);
         Py_DECREF(seq);
         return -1;
@@ -203,10 +204,11 @@ static void velocity_at(const PointQuery *self, const double *z, double *out) {
     const double sg = pre > -700 ? r / (1.0 + exp(-pre)) : 0.0;       /* r sigmoid(pre) */
     const double sat = 1.0 / sqrt(1.0 + rr / (c[C_R] * c[C_R]));
     const double lin = c[C_K] * sat;
+    const double psi = exp(-rr * c[C_OFFSET_RATE]);                  /* the offset's reach: exp(-r^2 / 2L^2) */
     double gg = DBL_MIN, s = 0.0, ff = 0.0;
     for (Py_ssize_t i = 0; i < d; i++) {
         grad[i] = 2.0 * kV * z[i] - sg * (gu[i] - gu_u * z[i]);
-        ft[i] = ft[i] - self->ft0[i] - lin * z[i];
+        ft[i] = ft[i] - psi * self->ft0[i] - lin * z[i];
         gg += grad[i] * grad[i];
         s += grad[i] * ft[i];
         ff += ft[i] * ft[i];

@@ -160,7 +160,7 @@ def test_ridge_normal_equations_summed_in_blocks_equal_the_whole_product(trained
     field = trained[0]
     rng = np.random.default_rng(3)
     x, y = rng.normal(scale=0.5, size=(50, 2)), rng.normal(size=(50, 2))
-    P = field._units(x) - field._phi0
+    P = field._units(x) - field._offset((x * x).sum(1))[:, None] * field._phi0
     sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / field.cfg.R ** 2)
     PtP, PtY = _ridge_normal_equations(field, x, y, block=7)
     np.testing.assert_allclose(PtP, P.T @ P, rtol=1e-12, atol=1e-12)
@@ -195,3 +195,21 @@ def test_rollout_sensitivity_gives_the_gradient_of_the_rollout_error(trained):
     W = field.arrays["W"]
     slope = (error_at(W + eps * dW) - error_at(W - eps * dW)) / (2 * eps)
     assert 2 * g @ dW.reshape(-1) == pytest.approx(slope, rel=0.1)     # Euler-linearised S: 4 % off here
+
+
+def test_the_offset_is_local_to_the_target_and_older_model_files_keep_it_everywhere():
+    """f̃ = Wᵀ(φ − ψ φ(0)) − k S z: f̃(0) = 0 either way; far from the units and the target the proposal is the linear
+    prior alone, unless the config predates the key (absent or None: ψ ≡ 1, the offset everywhere, as written)."""
+    field = _random_field(2, 5)
+    assert field.cfg.offset_width == 0.3
+    far = np.array([[40.0, -30.0]])          # no unit within reach, ψ = exp(−2500 / 0.18) = 0
+    sat = 1.0 / np.sqrt(1.0 + (far * far).sum() / field.cfg.R ** 2)
+    np.testing.assert_allclose(field.proposal(far), -field.cfg.k * sat * far, rtol=1e-12)
+    np.testing.assert_array_equal(field.proposal(np.zeros((1, 2))), np.zeros((1, 2)))
+    for old in ({k: v for k, v in field.config.items() if k != "offset_width"}, {**field.config, "offset_width": None}):
+        everywhere = DiscreteField.from_arrays(old, field.arrays)
+        assert everywhere.cfg.offset_width == np.inf and everywhere.config["offset_width"] is None
+        np.testing.assert_allclose(everywhere.proposal(far), -field.cfg.k * sat * far - field._phi0 @ field.arrays["W"],
+                                   rtol=1e-12)
+        np.testing.assert_allclose(everywhere.proposal(np.zeros((1, 2))), np.zeros((1, 2)), atol=1e-12)
+        assert everywhere.velocity_point(far[0].tolist()) == pytest.approx(everywhere.velocity_point_numpy(far[0].tolist()))

@@ -12,9 +12,9 @@ from learn.discrete import DiscreteConfig, DiscreteField
 from learn.motion import LearnedMotion, TaskFrame
 
 
-def _field(dim: int, seed: int, units: int = 60, features: int = 16) -> DiscreteField:
+def _field(dim: int, seed: int, units: int = 60, features: int = 16, offset_width: float = 0.3) -> DiscreteField:
     rng = np.random.default_rng(seed)
-    cfg = DiscreteConfig(dim=dim, k=0.3)
+    cfg = DiscreteConfig(dim=dim, k=0.3, offset_width=offset_width)
     return DiscreteField(cfg, {"C": rng.normal(size=(units, dim)), "S": rng.uniform(0.05, 0.5, units),
                                "W": 10 * rng.normal(size=(units, dim)), "Om": 3 * rng.normal(size=(features, dim)),
                                "b": rng.uniform(0, 2 * np.pi, features), "a": 4 * rng.normal(size=features)})
@@ -31,9 +31,9 @@ def test_the_compiled_query_is_built():
     assert _field(3, 0).compiled
 
 
-@pytest.mark.parametrize("dim,seed", [(1, 0), (2, 1), (3, 2), (7, 3)])
-def test_compiled_and_numpy_queries_agree_to_round_off(dim, seed):
-    field = _field(dim, seed)
+@pytest.mark.parametrize("dim,seed,offset_width", [(1, 0, 0.3), (2, 1, 0.3), (3, 2, 0.3), (7, 3, 0.3), (2, 4, np.inf)])
+def test_compiled_and_numpy_queries_agree_to_round_off(dim, seed, offset_width):
+    field = _field(dim, seed, offset_width=offset_width)
     z = _points(dim, 3000, seed)
     compiled = np.array([field.velocity_point(p.tolist()) for p in z])
     numpy = np.array([field.velocity_point_numpy(p.tolist()) for p in z])
@@ -75,9 +75,9 @@ def test_the_point_query_refuses_buffers_of_the_wrong_size():
     from learn._discrete_point import PointQuery
 
     good = dict(d=2, D=3, F=2, P=bytes(8 * 7 * 6), Wsum=bytes(8 * 3 * 3), Q=bytes(8 * 4 * 3), ft0=bytes(16),
-                constants=(1.0,) * 9)
+                constants=(1.0,) * 10)
     PointQuery(**good)
-    for key, bad in (("P", bytes(8)), ("Wsum", bytes(9)), ("ft0", bytes(8)), ("constants", (1.0,) * 8)):
+    for key, bad in (("P", bytes(8)), ("Wsum", bytes(9)), ("ft0", bytes(8)), ("constants", (1.0,) * 9)):
         with pytest.raises(ValueError, match=key if key != "constants" else "constants"):
             PointQuery(**{**good, key: bad})
     with pytest.raises(ValueError, match="sizes"):
