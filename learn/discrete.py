@@ -90,7 +90,7 @@ class DiscreteConfig:
     rho: float = 0.1              # ρ: width of the floor at the target
     eta: float = 1.0              # η: floor away from the demos ...
     n0: float = 0.3               # ... where Σφ ≪ N₀
-    offset_width: float = 0.3     # L: the offset W^T φ(0) that pins f̃(0) = 0 fades as ψ = exp(−|z|²/2L²)
+    offset_width: float = 0.2     # L: the offset W^T φ(0) that pins f̃(0) = 0 fades as ψ = exp(−|z|²/2L²)
                                   # (inf: it acts everywhere, as in model files written before the key existed)
     polish: int = 3               # Gauss-Newton steps of W on the RK4 reproductions' position error ...
     polish_alpha: float = 10.0    # ... plus this weight × the ridge objective of step 1

@@ -201,8 +201,8 @@ def test_the_offset_is_local_to_the_target_and_older_model_files_keep_it_everywh
     """f̃ = Wᵀ(φ − ψ φ(0)) − k S z: f̃(0) = 0 either way; far from the units and the target the proposal is the linear
     prior alone, unless the config predates the key (absent or None: ψ ≡ 1, the offset everywhere, as written)."""
     field = _random_field(2, 5)
-    assert field.cfg.offset_width == 0.3
-    far = np.array([[40.0, -30.0]])          # no unit within reach, ψ = exp(−2500 / 0.18) = 0
+    assert field.cfg.offset_width == 0.2
+    far = np.array([[40.0, -30.0]])          # no unit within reach, ψ = exp(−2500 / 0.08) = 0
     sat = 1.0 / np.sqrt(1.0 + (far * far).sum() / field.cfg.R ** 2)
     np.testing.assert_allclose(field.proposal(far), -field.cfg.k * sat * far, rtol=1e-12)
     np.testing.assert_array_equal(field.proposal(np.zeros((1, 2))), np.zeros((1, 2)))
