@@ -156,7 +156,9 @@ class DiscreteField:
         self._cc = (self._C * self._C).sum(1)
         self._isig = 1.0 / (2.0 * A["S"] ** 2)              # per unit
         self._phi0 = np.exp(-self._cc * self._isig)
-        self._offset_rate = 0.0 if math.isinf(c.offset_width) else 1.0 / (2.0 * c.offset_width ** 2)   # ψ = exp(−r² rate)
+        if not c.offset_width > 0:                          # NaN, 0 or negative: a tampered or foreign file
+            raise ValueError(f"discrete model: offset_width must be > 0 (or null), got {c.offset_width}")
+        self._offset_rate = 0.0 if math.isinf(c.offset_width) else 0.5 / c.offset_width ** 2   # ψ = exp(−r² rate)
         self._aOm = self._a[:, None] * self._Om           # (Dg, d): ∇_u a = (a ⊙ χ')ᵀ Ω
         self._cc1 = self._cc * self._isig                  # the batch path: e = z C2 − cc1 − |z|² isig
         self._C2 = ((2.0 * self._isig)[:, None] * self._C).T.copy()

@@ -88,7 +88,8 @@ static int PointQuery_init(PointQuery *self, PyObject *args, PyObject *kwds) {
     PyObject *seq = PySequence_Fast(constants, "PointQuery: constants must be a sequence of floats");
     if (seq == NULL) return -1;
     if (PySequence_Fast_GET_SIZE(seq) != N_CONSTANTS) {
-        PyErr_Format(PyExc_ValueError, "PointQuery: %d constants expected (k, delta, tau, gamma, kappa, rho, eta, n0, R, offset rate)",
+        PyErr_Format(PyExc_ValueError,
+                     "PointQuery: %d constants expected (k, delta, tau, gamma, kappa, rho, eta, n0, R, offset rate)",
                      N_CONSTANTS);
         Py_DECREF(seq);
         return -1;

@@ -198,8 +198,9 @@ def test_rollout_sensitivity_gives_the_gradient_of_the_rollout_error(trained):
 
 
 def test_the_offset_is_local_to_the_target_and_older_model_files_keep_it_everywhere():
-    """f̃ = Wᵀ(φ − ψ φ(0)) − k S z: f̃(0) = 0 either way; far from the units and the target the proposal is the linear
-    prior alone, unless the config predates the key (absent or None: ψ ≡ 1, the offset everywhere, as written)."""
+    """f̃ = Wᵀ(φ − ψ φ(0)) − k S z: f̃(0) = 0 either way; far from the units and the target the proposal is the
+    linear prior alone, unless the config predates the key (absent or None: ψ ≡ 1, the offset everywhere, as
+    written). A width that is not > 0 is refused."""
     field = _random_field(2, 5)
     assert field.cfg.offset_width == 0.2
     far = np.array([[40.0, -30.0]])          # no unit within reach, ψ = exp(−2500 / 0.08) = 0
@@ -212,4 +213,8 @@ def test_the_offset_is_local_to_the_target_and_older_model_files_keep_it_everywh
         np.testing.assert_allclose(everywhere.proposal(far), -field.cfg.k * sat * far - field._phi0 @ field.arrays["W"],
                                    rtol=1e-12)
         np.testing.assert_allclose(everywhere.proposal(np.zeros((1, 2))), np.zeros((1, 2)), atol=1e-12)
-        assert everywhere.velocity_point(far[0].tolist()) == pytest.approx(everywhere.velocity_point_numpy(far[0].tolist()))
+        point = far[0].tolist()
+        assert everywhere.velocity_point(point) == pytest.approx(everywhere.velocity_point_numpy(point))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="offset_width must be > 0"):
+            DiscreteField.from_arrays({**field.config, "offset_width": bad}, field.arrays)
