@@ -152,7 +152,8 @@ def cmd_fit(a: argparse.Namespace) -> int:
             repro = reproductions(task_velocity(motion), demos.x, demos.t)
         if figure is not None:
             figure.add_reproductions(repro)
-        motion.metadata["metrics"] = jsonable(evaluate_fit(motion, demos, repro))
+        # two threads for the grid check: by then the figure's process is done with the second core or nearly
+        motion.metadata["metrics"] = jsonable(evaluate_fit(motion, demos, repro, workers=2))
         save_model(out, motion)
         if figure is not None:
             figure.result()

@@ -182,14 +182,17 @@ def fit(demos: Demos, kind: str | None = None, settings=None, seed: int | None =
     return motion
 
 
-def evaluate_fit(motion: LearnedMotion, demos: Demos, repro: list[np.ndarray] | None = None) -> dict[str, Any]:
+def evaluate_fit(motion: LearnedMotion, demos: Demos, repro: list[np.ndarray] | None = None,
+                 workers: int = 1) -> dict[str, Any]:
     """Metrics on the training demos, in their units: lasa-v1 (discrete) or the periodic protocol.
 
-    ``repro``: the discrete reproductions from the demos' starts, if already computed."""
+    ``repro``: the discrete reproductions from the demos' starts, if already computed; ``workers``: threads for
+    the grid-convergence check (the same verdict with any number)."""
     f = task_velocity(motion)
     units = units_of(demos.meta)
     if motion.kind == "discrete":
-        m = discrete_metrics(f, demos.x, demos.t, motion.target_task, tol=one_mm(units, motion.scale), repro=repro)
+        m = discrete_metrics(f, demos.x, demos.t, motion.target_task, tol=one_mm(units, motion.scale), repro=repro,
+                             workers=workers)
         d = m.to_dict()
         d.pop("per_demo")
         d["tolerance"] = one_mm(units, motion.scale)

@@ -22,7 +22,7 @@ Protocol ``lasa-v1``, per demonstration (positions x_k at times t_k, k = 0..T-1)
   samples) over the demos' bounding box enlarged by 20% (each side moved out by 10% of the box's
   width along that axis), integrated with RK4 for 5× the mean demo duration with the mean demo
   time step, coarsened to at most 1000 steps; the fraction whose end lies within 1 mm (``tol``) of the target
-  (a start that comes within tol/100 is not integrated further: see ``box_convergence``).
+  (a start that comes within tol/100 is not integrated further: see ``_end_points``).
 * ``scale`` (``--scale 100``) multiplies positions by that factor before SEA and Vrmse — the
   convention under which the paper's table appears to be computed (SEA × scale², Vrmse × scale).
 
@@ -200,43 +200,60 @@ class Convergence:
 
 
 def grid_convergence(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[np.ndarray],
-                     target: np.ndarray, tol: float = 1.0, n: int = 10) -> Convergence:
+                     target: np.ndarray, tol: float = 1.0, n: int = 10, workers: int = 1) -> Convergence:
     """Fraction of grid starts ending within ``tol`` of ``target`` (protocol lasa-v1)."""
     lo, hi = bbox(xs)
     duration = float(np.mean([t[-1] - t[0] for t in ts]))
     dt = float(np.mean([np.mean(np.diff(t)) for t in ts]))
-    return box_convergence(velocity, lo, hi, duration, dt, target, tol=tol, n=n)
+    return box_convergence(velocity, lo, hi, duration, dt, target, tol=tol, n=n, workers=workers)
 
 
 def box_convergence(velocity: VelocityFn, lo: np.ndarray, hi: np.ndarray, duration: float, dt: float,
                     target: np.ndarray, tol: float = 1.0, n: int = 10, max_steps: int = 1000,
-                    horizon_factor: float = 5.0, starts: np.ndarray | None = None) -> Convergence:
+                    horizon_factor: float = 5.0, starts: np.ndarray | None = None, workers: int = 1) -> Convergence:
     """Grid starts over [lo, hi] enlarged 20% (or the given ``starts``), RK4 for ``horizon_factor``
     (lasa-v1: 5) × ``duration``; fraction within ``tol``.
 
     The step is the mean demo step ``dt``, coarsened if needed to at most ``max_steps`` steps per
     5 durations (a 5x-duration horizon is then integrated in 1000 steps — ~5 demo steps each on LASA).
     Each start is integrated on its own (the batch only shares the arithmetic), so a start's verdict
-    does not depend on which other starts are integrated with it.
+    does not depend on which other starts are integrated with it. That also makes ``workers`` > 1
+    safe: the starts are split between that many threads (worth it where ``velocity`` releases the
+    GIL, as the compiled discrete field does), with the same verdicts.
     """
     starts = grid_starts(lo, hi, n=n) if starts is None else np.asarray(starts, dtype=np.float64)
     horizon = horizon_factor * float(duration)
     steps = min(int(math.ceil(horizon / dt)), int(max_steps * horizon_factor / 5.0))
     target = np.asarray(target, dtype=np.float64)
-    end, live, done = starts.copy(), np.arange(len(starts)), 0
     with np.errstate(all="ignore"):
-        # in chunks; a start already within tol/100 of the target stops being integrated: V decreasing,
-        # it stays in a sublevel set that lies within tol unless V's level sets are elongated more than
-        # 100:1 (the models here are far from that); it saves most of the work
-        while done < steps and len(live):
-            k = min(50, steps - done)
-            end[live] = rk4_final(velocity, end[live], horizon / steps, k)
-            done += k
-            live = live[~(np.linalg.norm(end[live] - target, axis=1) <= 1e-2 * tol)]
+        if workers > 1 and len(starts) >= 2 * workers:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(workers, thread_name_prefix="lfd-convergence") as pool:
+                parts = np.array_split(starts, workers)
+                end = np.concatenate(list(pool.map(
+                    lambda part: _end_points(velocity, part, target, tol, horizon / steps, steps), parts)))
+        else:
+            end = _end_points(velocity, starts, target, tol, horizon / steps, steps)
         dist = np.linalg.norm(end - target, axis=1)
     dist = np.where(np.isfinite(dist), dist, np.inf)
     return Convergence(fraction=float(np.mean(dist <= tol)), starts=len(starts), horizon_s=horizon,
                        dt_s=horizon / steps, max_final_distance=float(dist.max()))
+
+
+def _end_points(velocity: VelocityFn, starts: np.ndarray, target: np.ndarray, tol: float, dt: float,
+                steps: int) -> np.ndarray:
+    """Where each start is after ``steps`` RK4 steps of ``dt``, in chunks of 50 steps. A start already within
+    tol/100 of the target stops being integrated: V decreasing, it stays in a sublevel set that lies within
+    tol unless V's level sets are elongated more than 100:1 (the models here are far from that); it saves
+    most of the work."""
+    end, live, done = starts.copy(), np.arange(len(starts)), 0
+    while done < steps and len(live):
+        k = min(50, steps - done)
+        end[live] = rk4_final(velocity, end[live], dt, k)
+        done += k
+        live = live[~(np.linalg.norm(end[live] - target, axis=1) <= 1e-2 * tol)]
+    return end
 
 
 # ---------------------------------------------------------------- lasa-v1 on a set of demos
@@ -263,7 +280,8 @@ def reproductions(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[n
 
 def discrete_metrics(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequence[np.ndarray],
                      target: np.ndarray, scale: float = 1.0, tol: float = 1.0,
-                     repro: Sequence[np.ndarray] | None = None, convergence: bool = True) -> DiscreteMetrics:
+                     repro: Sequence[np.ndarray] | None = None, convergence: bool = True,
+                     workers: int = 1) -> DiscreteMetrics:
     """Protocol lasa-v1 for one motion: reproductions, SEA, Vrmse, DTWD, final error, convergence.
 
     ``tol`` is 1 mm in the demos' units (1.0 for LASA mm, 0.001 for metres).
@@ -282,7 +300,7 @@ def discrete_metrics(velocity: VelocityFn, xs: Sequence[np.ndarray], ts: Sequenc
         per["vrmse"].append(vrmse(lambda p: scale * velocity(p / scale), scale * x, t))
         per["dtwd"].append(dtw[i])
         per["final_error"].append(final_error(x, xh))
-    conv = grid_convergence(velocity, xs, ts, target, tol=tol) if convergence else None
+    conv = grid_convergence(velocity, xs, ts, target, tol=tol, workers=workers) if convergence else None
     return DiscreteMetrics(protocol=PROTOCOL, scale=float(scale),
                            sea=float(np.mean(per["sea"])), vrmse=float(np.mean(per["vrmse"])),
                            dtwd=float(np.mean(per["dtwd"])), final_error=float(np.mean(per["final_error"])),

@@ -174,3 +174,20 @@ def test_cycle_reach_stops_a_start_once_there_with_the_verdicts_and_times_of_one
         np.testing.assert_array_equal(reached, within.any(0))
         np.testing.assert_array_equal(first, np.where(within.any(0), within.argmax(0) * (1.0 / 200), np.inf))
     assert M.cycle_reach(hopf, circle, circle, 1.0, n_starts=30)[0].all()
+
+
+def test_box_convergence_gives_the_same_verdict_on_any_number_of_threads():
+    """Each start is integrated on its own, so splitting the starts between threads changes nothing, to the bit."""
+    from learn.discrete import DiscreteConfig, DiscreteField
+
+    rng = np.random.default_rng(4)
+    D, Dg = 40, 16
+    field = DiscreteField(DiscreteConfig(dim=3, k=0.3), {
+        "C": rng.normal(size=(D, 3)), "S": rng.uniform(0.05, 0.5, D), "W": 5 * rng.normal(size=(D, 3)),
+        "Om": 3 * rng.normal(size=(Dg, 3)), "b": rng.uniform(0, 2 * np.pi, Dg), "a": 2 * rng.normal(size=Dg)})
+    lo, hi, target = -np.ones(3), np.ones(3), np.zeros(3)
+    one = M.box_convergence(field.velocity, lo, hi, 2.0, 0.01, target, tol=1e-3, n=6)
+    for workers in (2, 3):
+        many = M.box_convergence(field.velocity, lo, hi, 2.0, 0.01, target, tol=1e-3, n=6, workers=workers)
+        assert many == one
+    assert one.starts == 216 and 0.0 < one.max_final_distance
