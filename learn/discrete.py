@@ -205,13 +205,13 @@ class DiscreteField:
         np.minimum(e, 0.0, out=e)
         return np.exp(e, out=e)
 
-    def _offset(self, rr: np.ndarray) -> np.ndarray:
-        """ψ(z) = exp(−|z|²/2L²) (N,): how much of φ(0) the proposal subtracts at z (1 at the target)."""
-        return np.exp(-rr * self._offset_rate)
+    def _features(self, phi: np.ndarray, rr: np.ndarray) -> np.ndarray:
+        """φ(z) − ψ(z) φ(0) (N, D), ψ = exp(−|z|²/2L²): what W multiplies in f̃ (and ∂ż/∂W, and step 1's rows)."""
+        return phi - np.exp(-rr * self._offset_rate)[:, None] * self._phi0
 
-    def _proposal(self, z: np.ndarray, phi: np.ndarray, rr: np.ndarray) -> np.ndarray:
+    def _proposal(self, z: np.ndarray, features: np.ndarray, rr: np.ndarray) -> np.ndarray:
         sat = 1.0 / np.sqrt(1.0 + rr / self.cfg.R ** 2)
-        return (phi - self._offset(rr)[:, None] * self._phi0) @ self._W - (self.cfg.k * sat)[:, None] * z
+        return features @ self._W - (self.cfg.k * sat)[:, None] * z
 
     def _V_grad(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """V (N,), ∇V (N, d), r² (N,)."""
@@ -228,12 +228,13 @@ class DiscreteField:
         return k * rr, grad, rr
 
     def _velocity(self, z: np.ndarray, with_dW: bool = False):
-        """ż (N, d); ``with_dW`` also ∂ż/∂W[j, :] = (φ_j − φ_j(0)) M as (ż, φ − φ(0), M), with
+        """ż (N, d); ``with_dW`` also ∂ż/∂W[j, :] = (φ_j − ψ φ_j(0)) M as (ż, φ − ψ φ(0), M), with
         M = I − n'(s) ∇V∇Vᵀ/|∇V|² (N, d, d) (the switch's softness τ held fixed)."""
         c = self.cfg
         V, gV, rr = self._V_grad(z)
         phi = self._units(z)
-        ft = self._proposal(z, phi, rr)
+        features = self._features(phi, rr)
+        ft = self._proposal(z, features, rr)
         gg = (gV * gV).sum(1) + _TINY
         s = (gV * ft).sum(1)
         tau = c.tau * np.sqrt(gg) * np.sqrt((ft * ft).sum(1)) + _TINY
@@ -245,7 +246,7 @@ class DiscreteField:
             return zdot
         dn = (1.0 + c.gamma) * _sigmoid(s / tau)
         M = np.eye(self.dim)[None] - (dn / gg)[:, None, None] * gV[:, :, None] * gV[:, None, :]
-        return zdot, phi - self._offset(rr)[:, None] * self._phi0, M
+        return zdot, features, M
 
     def velocity_point(self, z: Sequence[float]) -> tuple[float, ...]:
         """``_velocity`` for one point given and returned as plain floats: the serving path. It runs compiled
@@ -314,7 +315,8 @@ class DiscreteField:
     def proposal(self, z: np.ndarray) -> np.ndarray:
         """f̃(z): the proposal network alone (before the Lyapunov projection)."""
         z = self._check(z)
-        return self._proposal(z, self._units(z), (z * z).sum(1))
+        rr = (z * z).sum(1)
+        return self._proposal(z, self._features(self._units(z), rr), rr)
 
 
 # -- fitting ----------------------------------------------------------------------------------
@@ -355,16 +357,16 @@ def _pull_back_samples(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig,
 
 def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray,
                             block: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-    """PᵀP and PᵀT of step 1's ridge regression: rows P = φ(x) − φ(0) and targets T = y + k S(r) x over the
+    """PᵀP and PᵀT of step 1's ridge regression: rows P = φ(x) − ψ(x) φ(0) and targets T = y + k S(r) x over the
     samples (x, y), summed over blocks of rows so that P (samples × units) is never held whole."""
     k, R = field.cfg.k, field.cfg.R
     D, d = len(field._phi0), field.dim
     PtP, PtY = np.zeros((D, D)), np.zeros((D, d))
     for i in range(0, len(Xa), block):
         x, y = Xa[i:i + block], Ya[i:i + block]
-        P = field._units(x)
-        P -= field._offset((x * x).sum(1))[:, None] * field._phi0
-        sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / R ** 2)
+        rr = (x * x).sum(1)
+        P = field._features(field._units(x), rr)
+        sat = 1.0 / np.sqrt(1.0 + rr / R ** 2)
         PtP += P.T @ P
         PtY += P.T @ (y + (k * sat)[:, None] * x)
     return PtP, PtY
@@ -477,7 +479,7 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
         k1, dphi, M = field._velocity(x, with_dW=True)
         v = field.velocity((x[None] + shifts).reshape(-1, d)).reshape(2 * d, n, d)     # ż at x ± εe_j, in one batch
         A = ((v[:d] - v[d:]) / (2 * eps)).transpose(1, 2, 0)    # ∂ż/∂x (n, d, d), central differences
-        for l in range(d):                                      # ∂ż_i/∂W[j, l] = (φ_j − φ_j(0)) M[i, l]
+        for l in range(d):                                      # ∂ż_i/∂W[j, l] = (φ_j − ψ φ_j(0)) M[i, l]
             np.multiply(M[:, :, None, l], dphi[:, None, :], out=B[..., l])
         S = S + h[k][:, None, None] * (A @ S + B.reshape(n, d, D * d))
         k2 = field.velocity(x + 0.5 * hk * k1)

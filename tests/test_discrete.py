@@ -160,7 +160,7 @@ def test_ridge_normal_equations_summed_in_blocks_equal_the_whole_product(trained
     field = trained[0]
     rng = np.random.default_rng(3)
     x, y = rng.normal(scale=0.5, size=(50, 2)), rng.normal(size=(50, 2))
-    P = field._units(x) - field._offset((x * x).sum(1))[:, None] * field._phi0
+    P = field._units(x) - np.exp(-(x * x).sum(1) / (2 * field.cfg.offset_width ** 2))[:, None] * field._phi0
     sat = 1.0 / np.sqrt(1.0 + (x * x).sum(1) / field.cfg.R ** 2)
     PtP, PtY = _ridge_normal_equations(field, x, y, block=7)
     np.testing.assert_allclose(PtP, P.T @ P, rtol=1e-12, atol=1e-12)
