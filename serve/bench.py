@@ -17,6 +17,12 @@ the two is our own work (decode, model, limits, encode, and the robot's tick).
    subscribed third-party client (:mod:`bench.foxglove_client`) and the robot's ROS 2 face at 100 Hz with a
    subscriber; the median over the pairs of the added share of late ticks.
 
+**Placement.** On a machine with two CPUs or more, every measured process runs pinned (``--cpus``,
+:func:`sim.process.pin_to_cpus`), as the README recommends on a small machine: the robot and the floor's
+ping on CPU 0, the policy and the floor's echo on CPU 1, the router where the scheduler puts it (pinned to
+the policy's core it left more states unanswered: ``bench/results/experiments.md``). The peer floor and loop
+are measured once more unpinned (``unpinned``), in the same run, to show what the placement buys.
+
 For every loop: p50 / p99 / max latency (state published -> command answering it received), late ticks
 (the answer came after the next state was sent), lost answers, answered commands per second, the CPU
 share of each process, and the per-stage thread CPU of the tick (publish, control, physics) and of the
@@ -72,6 +78,30 @@ class BenchSettings:
     topologies: tuple[str, ...] = TOPOLOGIES
     ros2: bool = True           # the ROS 2 loops and the faces pairs (peer)
     pushes: str = "human"       # through the router: the deployment's scripted pushes
+    pinned: bool = True         # the processes on cores of their own (module doc), where there are two
+
+
+@dataclass(frozen=True)
+class Placement:
+    """``--cpus`` of each measured process: ``robot`` for the sim and the ping, ``policy`` for the policy and
+    the echo (None: the scheduler's choice, as for the router)."""
+    robot: str | None = None
+    policy: str | None = None
+
+    def args(self, role: str) -> list[str]:
+        cpus = {"robot": self.robot, "policy": self.policy}[role]
+        return [] if cpus is None else ["--cpus", cpus]
+
+
+UNPINNED = Placement()
+
+
+def placement(pinned: bool) -> Placement:
+    """The robot on the first CPU this process may use, the policy on the second; unpinned with fewer."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if not pinned or len(cpus) < 2:
+        return UNPINNED
+    return Placement(robot=str(cpus[0]), policy=str(cpus[1]))
 
 
 def _ros2_sizes() -> tuple[int, int]:
@@ -106,7 +136,9 @@ def percentiles_ms(lat_s: np.ndarray) -> dict:
 # ---------------------------------------------------------------- roles (separate processes)
 def _echo(args: argparse.Namespace) -> None:
     from sim.bus.transport import ZenohOptions, open_session
+    from sim.process import pin_to_cpus
 
+    pin_to_cpus(args.cpus)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -137,7 +169,9 @@ def _echo(args: argparse.Namespace) -> None:
 def _ping(args: argparse.Namespace) -> None:
     from sim.bus.transport import ZenohOptions, open_session
     from sim.pacer import Pacer
+    from sim.process import pin_to_cpus
 
+    pin_to_cpus(args.cpus)
     n = int(round((args.duration + args.warmup) * args.rate))
     sent = np.full(n, np.nan)
     got = np.full(n, np.nan)
@@ -189,7 +223,8 @@ class _Topology:
 
     def __enter__(self) -> "_Topology":
         if self.name == "router":
-            self.router = python_process("-m", "serve.cli", "router", "--listen", self.endpoint, stderr=subprocess.DEVNULL)
+            self.router = python_process("-m", "serve.cli", "router", "--listen", self.endpoint,
+                                         stderr=subprocess.DEVNULL)
             time.sleep(1.0)
         return self
 
@@ -207,17 +242,18 @@ class _Topology:
         return ["--listen", self.endpoint] if listener else ["--connect", self.endpoint]
 
 
-def _floor(settings: BenchSettings, sizes: tuple[int, int], tmp: Path, topology: str) -> dict:
+def _floor(settings: BenchSettings, sizes: tuple[int, int], tmp: Path, topology: str,
+           where: Placement = UNPINNED) -> dict:
     with _Topology(topology) as topo:
         echo = python_process("-m", "serve.bench", "echo", "--mode", topology,
                    "--listen" if topology == "peer" else "--connect", topo.endpoint,
-                   "--reply-size", str(sizes[1]), stdout=subprocess.PIPE)
+                   "--reply-size", str(sizes[1]), *where.args("policy"), stdout=subprocess.PIPE)
         try:
             assert echo.stdout.readline().strip() == "ready"
             out = tmp / f"pingpong-{topology}.npz"
             ping = python_process("-m", "serve.bench", "ping", "--mode", topology, "--connect", topo.endpoint,
                        "--size", str(sizes[0]), "--rate", str(settings.rate), "--duration", str(settings.duration),
-                       "--warmup", str(settings.warmup), "--out", str(out))
+                       "--warmup", str(settings.warmup), "--out", str(out), *where.args("robot"))
             ping.wait(timeout=settings.duration + settings.warmup + 120)
         finally:
             echo.send_signal(signal.SIGINT)
@@ -269,14 +305,14 @@ def _velocity_cost_us(model_path: Path) -> float:
     return (time.thread_time() - t0) / 2000 * 1e6
 
 
-def _sim_alone(settings: BenchSettings, tmp: Path) -> dict:
+def _sim_alone(settings: BenchSettings, tmp: Path, where: Placement = UNPINNED) -> dict:
     """``sim run`` at the rate with nobody commanding it: the tick's own cost."""
     from sim.bus.transport import free_port
 
     sim = python_process("-m", "sim.cli", "run", "--robot", "alone", "--duration",
                          str(settings.duration + settings.warmup), "--rate", str(settings.rate),
                          "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", f"tcp/127.0.0.1:{free_port()}",
-                         stderr=subprocess.PIPE)
+                         *where.args("robot"), stderr=subprocess.PIPE)
     _, err = sim.communicate(timeout=settings.duration * 5 + 120)
     stats = sim_stats(sim, err)
     return {"tick_cpu_us": stats.get("tick_cpu_us"), "cpu_percent": {"sim": 100 * stats["cpu_s"] / stats["wall_s"]},
@@ -320,7 +356,7 @@ class _FoxgloveWatcher:
 
 def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, topology: str,
           ros_rate: float | None = None, ros_policy: bool = False, pushes: str = "none",
-          foxglove: bool = False) -> dict:
+          foxglove: bool = False, where: Placement = UNPINNED) -> dict:
     """One closed-loop run. ``ros_rate``: the robot is a ROS 2 node too, publishing at that rate (to a
     subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's;
     ``foxglove``: the robot serves its live view, to a subscribed third-party client."""
@@ -339,7 +375,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     ros_samples = [0]
     with _Topology(topology) as topo:
         policy = python_process("-m", "serve.cli", "start", "--model", str(model), "--robot", robot,
-                                *topo.args(listener=True), *(["--ros2"] if ros_policy else []),
+                                *topo.args(listener=True), *(["--ros2"] if ros_policy else []), *where.args("policy"),
                                 stderr=subprocess.DEVNULL)
         try:
             mode = "client" if topology == "router" else "peer"
@@ -352,7 +388,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                 sim = python_process("-m", "sim.cli", "run", "--robot", robot, "--duration",
                           str(settings.duration + settings.warmup), "--rate", str(settings.rate), "--start", start,
                           "--pushes", pushes, "--tick-log", str(log), *topo.args(listener=False), *sim_ros, *sim_fox,
-                          stderr=subprocess.PIPE)
+                          *where.args("robot"), stderr=subprocess.PIPE)
                 watcher = _FoxgloveWatcher(fox_port, settings.duration) if foxglove else None
                 while sim.poll() is None:       # the policy's CPU over the window in which it serves states
                     time.sleep(1.0)
@@ -397,6 +433,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                             "policy": 100 * (ib["cpu_s"] - ia["cpu_s"]) / (tb - ta)},
             "tick_cpu_us": stats.get("tick_cpu_us"), "policy_stage_cpu_us": ib.get("stage_cpu_us"),
             "policy_internal_us": ib["latency_us"], "policy_dropped": ib["dropped"],
+            "policy_stale_skipped": ib["stale_skipped"],      # whole run: states passed over for a newer one
             "sim_overruns": stats.get("overruns", 0), "pushes": pushes}
 
 
@@ -415,27 +452,38 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
         else:
             from learn import load_model
             model, target = settings.model, np.asarray(load_model(settings.model).target)
-        say(f"the tick alone (sim run, no policy, {d:g} s at {r:g} Hz)")
-        alone = _sim_alone(settings, tmp)
+        where = placement(settings.pinned)
+        pins = "" if where == UNPINNED else f", robot on CPU {where.robot}, policy on CPU {where.policy}"
+        say(f"the tick alone (sim run, no policy, {d:g} s at {r:g} Hz{pins})")
+        alone = _sim_alone(settings, tmp, where)
         for topology in settings.topologies:
-            say(f"{topology}: floor (zenoh ping-pong, {d:g} s at {r:g} Hz)")
-            floor = _floor(settings, sizes, tmp, topology)
+            say(f"{topology}: floor (zenoh ping-pong, {d:g} s at {r:g} Hz{pins})")
+            floor = _floor(settings, sizes, tmp, topology, where)
             pushes = settings.pushes if topology == "router" else "none"
             say(f"{topology}: closed loop (sim run + serve start{', pushes ' + pushes if pushes != 'none' else ''})")
-            loop = _loop(settings, model, target, tmp, topology, pushes=pushes)
+            loop = _loop(settings, model, target, tmp, topology, pushes=pushes, where=where)
             parts[topology] = {"floor": floor, "loop": loop}
-        ros = _ros2_parts(settings, model, target, tmp) if settings.ros2 and "peer" in settings.topologies else None
+        unpinned = None
+        if where != UNPINNED and "peer" in settings.topologies:
+            say("peer, unpinned: floor and closed loop, for comparison")
+            unpinned = {"floor": _floor(settings, sizes, tmp, "peer"),
+                        "loop": _loop(settings, model, target, tmp, "peer")}
+        ros = (_ros2_parts(settings, model, target, tmp, where) if settings.ros2 and "peer" in settings.topologies
+               else None)
         velocity_us = _velocity_cost_us(model)
     result = {
         "protocol": {"rate_hz": settings.rate, "duration_s": settings.duration, "warmup_s": settings.warmup,
                      "state_bytes": sizes[0], "command_bytes": sizes[1], "ros2_bytes": list(_ros2_sizes()),
                      "transport": {"peer": "zenoh peer-to-peer, tcp loopback",
                                    "router": "zenoh clients through a serve router process, tcp loopback"},
-                     "cpus": os.cpu_count(), "load_avg_at_end": list(os.getloadavg())},
+                     "cpus": os.cpu_count(), "load_avg_at_end": list(os.getloadavg()),
+                     "placement": dataclasses.asdict(where)},
         "tick_alone": alone,
         "topologies": parts,
         "model_velocity_us": velocity_us,
     }
+    if unpinned is not None:
+        result["unpinned"] = unpinned
     if ros is not None:
         result["ros2"] = ros
     result["summary"] = summary(result)
@@ -444,22 +492,23 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
     return result
 
 
-def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path) -> dict:
+def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path,
+                where: Placement = UNPINNED) -> dict:
     """The ROS 2 loop at 1 kHz and 100 Hz next to a ROS-sized floor, then the faces in alternating pairs."""
     say = lambda text: print(f"serve bench: {text} ...", file=sys.stderr)  # noqa: E731
     say("ROS 2: floor (zenoh ping-pong of PoseStamped / TwistStamped sizes, peer)")
-    floor = _floor(settings, _ros2_sizes(), tmp, "peer")
+    floor = _floor(settings, _ros2_sizes(), tmp, "peer", where)
     loops = {}
     for rate in (settings.rate, 100.0):
         say(f"ROS 2 loop (sim run --ros2 --ros-rate {rate:g} + serve start --ros2)")
-        loops[f"{rate:g}"] = _loop(settings, model, target, tmp, "peer", ros_rate=rate, ros_policy=True)
+        loops[f"{rate:g}"] = _loop(settings, model, target, tmp, "peer", ros_rate=rate, ros_policy=True, where=where)
     short = dataclasses.replace(settings, duration=settings.duration / FACE_ROUNDS)
     pairs = []
     for k in range(FACE_ROUNDS):
         say(f"faces off / on (Foxglove view with a subscribed client + ROS 2 face at 100 Hz, listened to), round "
             f"{k + 1} of {FACE_ROUNDS}")
-        pairs.append((_loop(short, model, target, tmp, "peer"),
-                      _loop(short, model, target, tmp, "peer", ros_rate=100.0, foxglove=True)))
+        pairs.append((_loop(short, model, target, tmp, "peer", where=where),
+                      _loop(short, model, target, tmp, "peer", ros_rate=100.0, foxglove=True, where=where)))
     faces = {"rounds": FACE_ROUNDS, "duration_s_each": short.duration,
              "late_share_off": [off["late_share"] for off, _ in pairs],
              "late_share_on": [on["late_share"] for _, on in pairs],
@@ -516,6 +565,13 @@ def summary(r: dict) -> dict:
                 s["added_late_points"] <= g["router_added_late_points"])
             met[f"router: >= {g['router_answered_per_s']:g} answered commands/s (pushes: {l_['pushes']})"] = (
                 s["answered_per_s"] >= g["router_answered_per_s"])
+    if "unpinned" in r:
+        f, l_ = r["unpinned"]["floor"], r["unpinned"]["loop"]
+        out["peer_unpinned"] = {"floor_p50_ms": f["p50"], "loop_p50_ms": l_["p50"], "added_p50_ms": l_["p50"] - f["p50"],
+                                "floor_late_share": f["late_share"], "loop_late_share": l_["late_share"],
+                                "lost": l_["lost"], "policy_path_p50_us": l_["policy_internal_us"]["p50"],
+                                "tick_cpu_p50_us": _tick_total(l_), "policy_cpu_p50_us": _policy_total(l_),
+                                "cpu_percent": l_["cpu_percent"]}
     if "ros2" in r:
         ros, f = r["ros2"], r["ros2"]["floor"]
         fast = ros["loops"][f"{r['protocol']['rate_hz']:g}"]
@@ -540,10 +596,23 @@ def _stages(d: dict | None, names: tuple[str, ...]) -> str:
         f"{sum(d[k]['p50'] for k in names if k in d):.0f}; total p99 {d['total']['p99']:.0f})"
 
 
+def _skipped(loop: dict) -> str:
+    n = loop.get("policy_stale_skipped")
+    return "" if n is None else f" ({n} skipped)"
+
+
+def _placement_text(where: dict) -> str:
+    if not where.get("robot"):
+        return "Every process placed by the scheduler (unpinned)."
+    return (f"Pinned (`--cpus`): the robot and the ping on CPU {where['robot']}, the policy and the echo on CPU "
+            f"{where['policy']}, the router unpinned; the `unpinned` rows are the same peer floor and loop left to "
+            "the scheduler.")
+
+
 def markdown(r: dict) -> str:
     p, sm = r["protocol"], r["summary"]
     row = lambda name, d, cpu: (f"| {name} | {d['p50']:.3f} | {d['p99']:.3f} | {d['max']:.2f} | "  # noqa: E731
-                                f"{100 * d['late_share']:.2f} % | {d['lost']} | "
+                                f"{100 * d['late_share']:.2f} % | {d['lost']}{_skipped(d)} | "
                                 f"{d.get('answered_per_s', float('nan')):.0f} | {cpu} |")
     cpu = lambda d: ", ".join(f"{k} {v:.0f} %" for k, v in d["cpu_percent"].items())  # noqa: E731
     tick_stages, policy_stages = ("publish", "control", "physics"), ("decode", "model", "encode", "put")
@@ -553,7 +622,7 @@ def markdown(r: dict) -> str:
         f"{p['duration_s']:g} s per part after {p['warmup_s']:g} s warm-up; state {p['state_bytes']} B, "
         f"command {p['command_bytes']} B (ROS 2: pose {p['ros2_bytes'][0]} B, twist {p['ros2_bytes'][1]} B with the "
         f"attachment); {p['cpus']} CPUs, load average at the end {p['load_avg_at_end'][0]:.1f}. Every floor is "
-        "measured just before its loop.",
+        "measured just before its loop. " + _placement_text(p.get("placement") or {}),
         "",
         "| | p50 (ms) | p99 (ms) | max (ms) | late ticks | lost | answered/s | CPU |",
         "|---|---|---|---|---|---|---|---|",
@@ -564,6 +633,10 @@ def markdown(r: dict) -> str:
         lines += [row(f"{topology}: floor, bare zenoh ping-pong", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
                       cpu(f)),
                   row(f"{topology}: closed loop, sim run + serve start{pushes}", l_, cpu(l_))]
+    if "unpinned" in r:
+        f, l_ = r["unpinned"]["floor"], r["unpinned"]["loop"]
+        lines += [row("peer, unpinned: floor", {**f, "answered_per_s": f["ticks"] / p["duration_s"]}, cpu(f)),
+                  row("peer, unpinned: closed loop", l_, cpu(l_))]
     if "ros2" in r:
         f = r["ros2"]["floor"]
         lines.append(row("ROS 2: floor, bare zenoh ping-pong (ROS sizes)", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
@@ -576,6 +649,8 @@ def markdown(r: dict) -> str:
               f"| the tick alone (no policy; process {r['tick_alone']['cpu_us_per_tick']:.0f} µs CPU per tick) | "
               f"{_stages(r['tick_alone']['tick_cpu_us'], tick_stages)} | – | – |"]
     loops = [(f"{t}", part["loop"]) for t, part in r["topologies"].items()]
+    if "unpinned" in r:
+        loops.append(("peer, unpinned", r["unpinned"]["loop"]))
     if "ros2" in r:
         loops += [(f"ROS 2 at {k} Hz", v) for k, v in r["ros2"]["loops"].items()]
     for name, l_ in loops:
@@ -597,7 +672,8 @@ def markdown(r: dict) -> str:
                   "to the subscriber " + ", ".join(str(x) for x in fc["ros2_samples_to_listener"]) + ".",
                   "",
                   "Late: the answer came after the next state was sent (ROS 2 at 100 Hz: after the next ROS 2 state); "
-                  "lost: never answered (ROS 2: published over ROS 2 and never answered).", ""]
+                  "lost: never answered (ROS 2: published over ROS 2 and never answered); skipped: states the policy "
+                  "passed over because a newer one had arrived (whole run, warm-up included).", ""]
     lines += ["Goals (issue 15):", ""]
     lines += [f"- {k}: {'met' if v else 'not met' if v is not None else 'not measured'}" for k, v in sm["goals"].items()]
     return "\n".join(lines) + "\n"
@@ -611,6 +687,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--listen")
     e.add_argument("--connect")
     e.add_argument("--reply-size", type=int, required=True)
+    e.add_argument("--cpus", default=None)
     g = sub.add_parser("ping")
     g.add_argument("--mode", choices=TOPOLOGIES, default="peer")
     g.add_argument("--connect", required=True)
@@ -619,18 +696,21 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--duration", type=float, default=30.0)
     g.add_argument("--warmup", type=float, default=2.0)
     g.add_argument("--out", type=Path, required=True)
+    g.add_argument("--cpus", default=None)
     r = sub.add_parser("run")
     r.add_argument("--out", type=Path, default=Path("bench/results"))
     r.add_argument("--duration", type=float, default=30.0)
     r.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=list(TOPOLOGIES))
     r.add_argument("--no-ros2", action="store_true", help="skip the ROS 2 loops and the faces pairs")
+    r.add_argument("--unpinned", action="store_true", help="let the scheduler place every process (module doc)")
     args = p.parse_args(argv)
     if args.role == "echo":
         _echo(args)
     elif args.role == "ping":
         _ping(args)
     else:
-        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), ros2=not args.no_ros2)
+        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), ros2=not args.no_ros2,
+                                 pinned=not args.unpinned)
         print(json.dumps(run(args.out, settings)["summary"], indent=2))
     return 0
 

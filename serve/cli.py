@@ -27,6 +27,7 @@ from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
 from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
 from sim.faces.foxglove import add_foxglove_argument
+from sim.process import add_cpu_argument
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,9 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--ros-domain", default=None, metavar="N", help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
     ros.add_argument("--ros-node", default="", metavar="NAME", help="node name (default <robot>_policy)")
     add_foxglove_argument(st)
+    add_cpu_argument(st)
     add_zenoh_arguments(st)
 
     rt = sub.add_parser("router", help="run a zenoh router (default tcp/127.0.0.1:7447)")
+    add_cpu_argument(rt)
     add_zenoh_arguments(rt, mode="router")
 
     inf = sub.add_parser("info", help="print a running policy's model and statistics")
@@ -78,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--duration", type=float, default=30.0, help="s of each measurement (default %(default)s)")
     b.add_argument("--topology", nargs="+", choices=("peer", "router"), default=["peer", "router"],
                    help="peer: the processes linked directly; router: clients through a serve router (default both)")
+    b.add_argument("--unpinned", action="store_true",
+                   help="let the scheduler place every process (default: the robot on one CPU, the rest on another)")
     return p
 
 
@@ -101,9 +106,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.command in ("start", "router"):
-        from sim.process import return_large_blocks_to_the_os
+        from sim.process import pin_to_cpus, return_large_blocks_to_the_os
 
         return_large_blocks_to_the_os()
+        pin_to_cpus(args.cpus)            # a bad list: ValueError, one line (main)
     if args.command == "start":
         from serve.policy import NodeDied, PolicyError, PolicySettings, run
 
@@ -157,7 +163,8 @@ def _dispatch(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.command == "bench":
         from serve.bench import BenchSettings, run as run_bench
 
-        result = run_bench(args.out, BenchSettings(duration=args.duration, topologies=tuple(args.topology)))
+        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), pinned=not args.unpinned)
+        result = run_bench(args.out, settings)
         print(json.dumps(result["summary"], indent=2))
         return 0
     raise AssertionError(args.command)

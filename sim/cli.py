@@ -28,6 +28,7 @@ from sim.bus.transport import TransportError, add_zenoh_arguments, open_session,
 from sim.errors import first_line
 from sim.faces.camera import add_camera_argument
 from sim.faces.foxglove import DEFAULT_HOST, DEFAULT_PORT, add_foxglove_argument, parse_endpoint
+from sim.process import add_cpu_argument
 
 
 def _position(text: str) -> tuple[float, float, float]:
@@ -76,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "mouse in --gui) instead of holding still")
     add_foxglove_argument(r)
     add_camera_argument(r)
+    add_cpu_argument(r)
     r.add_argument("--tick-log", type=Path, default=None, metavar="FILE",
                    help="stream one row per tick (latency, command, position, push) to FILE (sim.ticklog)")
     a = r.add_argument_group("command authority (the robot's own bounds, whoever commands it)")
@@ -153,9 +155,14 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from sim.faces import FaceDied
     from sim.faces.camera import CameraError
     from sim.node import NodeSettings, run_node
-    from sim.process import return_large_blocks_to_the_os
+    from sim.process import pin_to_cpus, return_large_blocks_to_the_os
 
     return_large_blocks_to_the_os()
+    try:
+        pin_to_cpus(args.cpus)
+    except ValueError as e:
+        print(f"sim: error: {first_line(e)}", file=sys.stderr)
+        return 2
     if not args.rate > 0:
         print("sim: error: --rate must be positive", file=sys.stderr)
         return 2

@@ -30,6 +30,14 @@ temporaries — a model check's sample batches, a multi-megabyte payload — com
 in the process's RSS after they are freed. With the threshold fixed they are mapped and unmapped, so
 a node's memory returns to its working set after a burst. The hot paths allocate only small blocks.
 
+**A core of its own** (:func:`pin_to_cpus`, ``--cpus`` on ``sim run``, ``serve start`` and ``serve router``).
+On a small machine the robot and the policy each wake a thousand times a second; left to the scheduler,
+their threads and zenoh's migrate between the cores at every wake-up and start from cold caches on the
+other one. Pinned (the robot on one core, the policy on the other) the same loop costs a
+fifth less CPU and its late ticks drop several-fold (``bench/results/experiments.md``: pinning). Every
+thread of the process is pinned, and every thread it starts inherits the set; a process that gives way
+(below) takes every core back, since it runs only when a core is idle anyway.
+
 **Giving way** (:func:`take_only_idle_cpu`). A process that wakes periodically beside the loop — the
 camera renderer, ``sim view`` — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
 process that slept since its last burst wakes with the scheduler's credit for that sleep, and EEVDF
@@ -52,7 +60,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Iterable, Iterator
 
 log = logging.getLogger("sim.process")
 _M_MMAP_THRESHOLD = -3          # mallopt parameter number (malloc.h)
@@ -173,15 +181,75 @@ def return_large_blocks_to_the_os() -> bool:
     return ok
 
 
+def parse_cpu_list(text: str) -> frozenset[int]:
+    """CPUs written as taskset and ``/proc`` write them: ``0``, ``1,3``, ``0-2,5``. ValueError (naming the
+    text) when malformed, empty, or naming a CPU this process may not run on."""
+    cpus: set[int] = set()
+    try:
+        for part in text.split(","):
+            first, dash, last = part.strip().partition("-")
+            lo, hi = int(first), int(last if dash else first)
+            if lo < 0 or hi < lo:
+                raise ValueError
+            cpus.update(range(lo, hi + 1))
+    except ValueError:
+        raise ValueError(f"--cpus {text!r}: expected CPU numbers such as 0, 1,3 or 0-2") from None
+    allowed = os.sched_getaffinity(0)
+    if not cpus <= allowed:
+        raise ValueError(f"--cpus {text!r}: CPU {min(cpus - allowed)} is not available here "
+                         f"(this process may use {_cpu_list(allowed)})")
+    return frozenset(cpus)
+
+
+def _cpu_list(cpus: Iterable[int]) -> str:
+    return ",".join(str(c) for c in sorted(cpus))
+
+
+def add_cpu_argument(parser) -> None:
+    """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`)."""
+    parser.add_argument("--cpus", default=None, metavar="LIST",
+                        help="run every thread on these CPUs, e.g. 0 or 1,3 (default: any). On a small machine, "
+                             "give the robot a core of its own and the policy the other")
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]                                                   # 0: the calling thread
+
+
+def _set_affinity_of_every_thread(cpus: Iterable[int]) -> None:
+    for tid in _threads():
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:                                   # a thread that has ended since
+            pass
+
+
+def pin_to_cpus(text: str | None) -> frozenset[int] | None:
+    """Run every thread of this process, and every thread they start, on the CPUs ``text`` names
+    (:func:`parse_cpu_list`); None leaves the scheduler's choice. Returns the set. Call it early, but it
+    also moves threads already running (zenoh's, BLAS's)."""
+    if text is None:
+        return None
+    cpus = parse_cpu_list(text)
+    _set_affinity_of_every_thread(cpus)
+    log.info("running on CPU %s", _cpu_list(cpus))
+    return cpus
+
+
 def take_only_idle_cpu() -> str:
     """Put this process in ``SCHED_IDLE`` — every thread it has (Linux schedules threads, not processes)
-    and, inherited, every thread they start — or at nice 19 where the class is missing; returns which.
+    and, inherited, every thread they start — or at nice 19 where the class is missing, on every core it may
+    use (a pin inherited from the node that started it is undone); returns which.
     For a process whose every thread may wait while the machine is busy (module doc: never a process
     with a thread that shares a GIL with the tick)."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    try:      # idle time on any core will do: undo a pin inherited from a node (the kernel keeps our cpuset's)
+        _set_affinity_of_every_thread(range(os.cpu_count() or 1))
     except OSError:
-        tids = [0]                                                   # 0: the calling thread
+        pass
+    tids = _threads()
     try:
         for tid in tids:
             try:

@@ -1,0 +1,119 @@
+"""``--cpus``: a node's every thread on the cores it was given (sim.process.pin_to_cpus), and serve bench's
+placement of the measured processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from serve.bench import UNPINNED, Placement, placement
+from sim.bus.transport import free_port
+from sim.process import parse_cpu_list
+
+CPUS = sorted(os.sched_getaffinity(0))
+assert len(CPUS) >= 2, "the pinning tests need a machine with two CPUs (the one the loop is measured on)"
+LAST = str(CPUS[-1])
+
+
+def _thread_cpus(pid: int) -> set[str]:
+    """Cpus_allowed_list of every thread of ``pid``."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+        except OSError:                        # a thread that ended meanwhile
+            continue
+        out.update(line.split()[1] for line in status.splitlines() if line.startswith("Cpus_allowed_list"))
+    return out
+
+
+def test_cpu_lists_read_as_taskset_writes_them():
+    assert parse_cpu_list(str(CPUS[0])) == {CPUS[0]}
+    assert parse_cpu_list(",".join(map(str, CPUS))) == set(CPUS)
+    assert parse_cpu_list(f"{CPUS[0]}-{CPUS[1]}") == set(range(CPUS[0], CPUS[1] + 1))
+    for bad in ("", "x", "1-0", "-1", "0,,1", "0-"):
+        with pytest.raises(ValueError, match="expected CPU numbers"):
+            parse_cpu_list(bad)
+    with pytest.raises(ValueError, match=f"CPU {max(CPUS) + 1} is not available here"):
+        parse_cpu_list(str(max(CPUS) + 1))
+
+
+def test_a_router_runs_every_thread_on_its_cpus_zenohs_included():
+    port = free_port()
+    p = subprocess.Popen([sys.executable, "-m", "serve.cli", "router", "--cpus", LAST,
+                          "--listen", f"tcp/127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while "up, listening" not in line:
+            line = p.stderr.readline()
+            assert line, "serve router exited before it was up"
+        assert len(os.listdir(f"/proc/{p.pid}/task")) > 2          # zenoh's runtime threads are there
+        assert _thread_cpus(p.pid) == {LAST}
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=20)
+
+
+def test_the_robot_ticks_on_its_cpu_and_says_so(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robot", "pin", "--duration", "3", "--cpus", LAST,
+                          "--listen", f"tcp/127.0.0.1:{free_port()}"], stderr=subprocess.PIPE, text=True)
+    err = ""
+    while f"running on CPU {LAST}" not in err:
+        line = p.stderr.readline()
+        assert line, f"sim run ended before it pinned itself: {err}"
+        err += line
+    seen: set[str] = set()
+    for _ in range(5):                         # while it starts zenoh, the world and the tick
+        seen |= _thread_cpus(p.pid)
+        time.sleep(0.2)
+    err += p.communicate(timeout=30)[1]
+    assert p.returncode == 0, err
+    assert seen == {LAST}
+    assert json.loads(err.strip().splitlines()[-1])["ticks"] > 0
+
+
+@pytest.mark.parametrize("argv", [["serve.cli", "router"], ["sim.cli", "run", "--duration", "0.1"]])
+def test_a_cpu_the_machine_lacks_is_one_line_naming_it(argv):
+    r = subprocess.run([sys.executable, "-m", *argv, "--cpus", str(max(CPUS) + 1)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].endswith(f"CPU {max(CPUS) + 1} is not available here "
+                                                      f"(this process may use {','.join(map(str, CPUS))})")
+    assert "Traceback" not in r.stderr
+
+
+def test_a_process_that_gives_way_takes_every_core_back():
+    """A camera renderer started by a pinned robot inherits its pin; in the idle class it may use any core."""
+    code = ("import os; from sim.process import pin_to_cpus, take_only_idle_cpu; pin_to_cpus(%r); "
+            "a = sorted(os.sched_getaffinity(0)); take_only_idle_cpu(); print(a, sorted(os.sched_getaffinity(0)))")
+    out = subprocess.run([sys.executable, "-c", code % LAST], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split("] [") == [f"[{LAST}", ", ".join(map(str, CPUS)) + "]\n"]
+
+
+def test_the_bench_gives_the_robot_a_core_and_the_policy_another():
+    assert placement(True) == Placement(robot=str(CPUS[0]), policy=str(CPUS[1]))
+    assert placement(False) == UNPINNED
+    assert Placement("0", "1").args("robot") == ["--cpus", "0"] and Placement("0", "1").args("policy") == ["--cpus", "1"]
+    assert UNPINNED.args("robot") == []
+
+
+def test_serve_bench_runs_pinned_and_unpinned_in_one_run(tmp_path):
+    """The whole peer part, short: the tick alone, floor and loop pinned, then both unpinned."""
+    r = subprocess.run([sys.executable, "-m", "serve.bench", "run", "--duration", "1", "--topology", "peer",
+                        "--no-ros2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "serve.json").read_text())
+    md = (tmp_path / "serve.md").read_text()
+    assert res["protocol"]["placement"] == {"robot": str(CPUS[0]), "policy": str(CPUS[1])}
+    for part in (res["topologies"]["peer"]["loop"], res["unpinned"]["loop"]):
+        assert part["answered"] > 500 and part["p50"] < 5.0
+        assert set(part["policy_stage_cpu_us"]) >= {"decode", "model", "encode", "put"}
+    assert res["summary"]["peer_unpinned"]["loop_p50_ms"] > 0
+    assert "peer, unpinned: closed loop" in md and "Pinned (`--cpus`)" in md
