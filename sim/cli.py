@@ -31,6 +31,9 @@ from sim.faces.foxglove import DEFAULT_HOST, DEFAULT_PORT, add_foxglove_argument
 from sim.process import add_cpu_argument
 
 
+SMALL_MACHINE_CPUS = 4     # up to this many, a real-time robot started unpinned says how to pin it
+
+
 def _position(text: str) -> tuple[float, float, float]:
     try:
         x, y, z = (float(v) for v in text.split(","))
@@ -163,6 +166,11 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     except ValueError as e:
         print(f"sim: error: {first_line(e)}", file=sys.stderr)
         return 2
+    cpus = sorted(os.sched_getaffinity(0))
+    if args.cpus is None and not args.lockstep and 2 <= len(cpus) <= SMALL_MACHINE_CPUS:
+        logging.getLogger("sim").info("%d CPUs: give the robot a core of its own (--cpus %d here, --cpus %d on serve "
+                                      "start) and the 1 kHz loop stays on time when the machine is busy (README)",
+                                      len(cpus), cpus[0], cpus[1])
     if not args.rate > 0:
         print("sim: error: --rate must be positive", file=sys.stderr)
         return 2

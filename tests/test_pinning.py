@@ -77,6 +77,15 @@ def test_the_robot_ticks_on_its_cpu_and_says_so(tmp_path):
     assert p.returncode == 0, err
     assert seen == {LAST}
     assert json.loads(err.strip().splitlines()[-1])["ticks"] > 0
+    assert "give the robot a core of its own" not in err
+
+
+def test_an_unpinned_robot_on_a_small_machine_says_how_to_pin_it():
+    r = subprocess.run([sys.executable, "-m", "sim.cli", "run", "--robot", "hint", "--duration", "0.2",
+                        "--listen", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    hint = f"{len(CPUS)} CPUs: give the robot a core of its own (--cpus {CPUS[0]} here, --cpus {CPUS[1]} on serve start)"
+    assert (hint in r.stderr) == (len(CPUS) <= 4), r.stderr
 
 
 @pytest.mark.parametrize("argv", [["serve.cli", "router"], ["sim.cli", "run", "--duration", "0.1"]])
