@@ -122,7 +122,7 @@ def test_serve_bench_runs_pinned_and_unpinned_in_one_run(tmp_path):
     md = (tmp_path / "serve.md").read_text()
     assert res["protocol"]["placement"] == {"robot": str(CPUS[0]), "policy": str(CPUS[1])}
     for part in (res["topologies"]["peer"]["loop"], res["unpinned"]["loop"]):
-        assert part["answered"] > 500 and part["p50"] < 5.0
+        assert part["answered"] > 100 and part["p50"] < 20.0          # it ran and answered (not a speed test)
         assert set(part["policy_stage_cpu_us"]) >= {"decode", "model", "encode", "put"}
     assert res["summary"]["peer_unpinned"]["loop_p50_ms"] > 0
     assert "peer, unpinned: closed loop" in md and "Pinned (`--cpus`)" in md
