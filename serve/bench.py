@@ -13,9 +13,10 @@ the two is our own work (decode, model, limits, encode, and the robot's tick).
 4. **ROS 2** — ``sim run --ros2`` + ``serve start --ros2`` (PoseStamped in, TwistStamped out on
    rmw_zenoh's keys, peer to peer) with the topics at 1 kHz and at 100 Hz, against a floor of ROS-sized
    messages; latency as the robot measures it (state handed to the face -> its TwistStamped back);
-5. **faces** — the peer JSON loop in alternating pairs, faces off and on: the Foxglove live view with a
-   subscribed third-party client (:mod:`bench.foxglove_client`) and the robot's ROS 2 face at 100 Hz with a
-   subscriber; the median over the pairs of the added share of late ticks.
+5. **faces** — the peer JSON loop in rounds of three: faces off; on, with the robot's ROS 2 face at 100 Hz
+   (a subscriber listening) and the Foxglove live view with a subscribed third-party client
+   (:mod:`bench.foxglove_client`) served by the robot's own process; on, with the view served by ``sim
+   view``, a process of its own. The median over the rounds of the added share of late ticks, for each.
 
 **Placement.** On a machine with two CPUs or more, every measured process runs pinned (``--cpus``,
 :func:`sim.process.pin_to_cpus`), as the README recommends on a small machine: the robot and the floor's
@@ -53,8 +54,8 @@ from pathlib import Path
 import numpy as np
 
 PING_KEY, PONG_KEY = "bench/ping", "bench/pong"
+IN_ROBOT, OWN_PROCESS = "in the robot", "sim view"      # where the Foxglove live view of a loop runs
 TOPOLOGIES = ("peer", "router")
-FACE_ROUNDS = 3          # alternating faces off / on runs
 # the issue's goals (hot path, issue 15): per part, what the summary checks
 GOALS = {
     "tick_cpu_p50_us": 150.0,           # sim tick (publish + control + physics), no policy: median thread CPU
@@ -79,6 +80,7 @@ class BenchSettings:
     ros2: bool = True           # the ROS 2 loops and the faces pairs (peer)
     pushes: str = "human"       # through the router: the deployment's scripted pushes
     pinned: bool = True         # the processes on cores of their own (module doc), where there are two
+    face_rounds: int = 3        # faces off / on rounds, ``duration / face_rounds`` s each
 
 
 @dataclass(frozen=True)
@@ -356,10 +358,11 @@ class _FoxgloveWatcher:
 
 def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, topology: str,
           ros_rate: float | None = None, ros_policy: bool = False, pushes: str = "none",
-          foxglove: bool = False, where: Placement = UNPINNED) -> dict:
+          foxglove: str | None = None, where: Placement = UNPINNED) -> dict:
     """One closed-loop run. ``ros_rate``: the robot is a ROS 2 node too, publishing at that rate (to a
     subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's;
-    ``foxglove``: the robot serves its live view, to a subscribed third-party client."""
+    ``foxglove``: the live view, to a subscribed third-party client — :data:`IN_ROBOT` served by the robot's
+    own process (``sim run --foxglove``), :data:`OWN_PROCESS` by ``sim view`` (peer topology)."""
     from serve.policy import query_info, wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
@@ -370,7 +373,9 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     ros_endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim_ros = [] if ros_rate is None else ["--ros2", "--ros-rate", str(ros_rate), "--connect", ros_endpoint]
     fox_port = free_port()
-    sim_fox = ["--foxglove", f"127.0.0.1:{fox_port}"] if foxglove else []
+    view_endpoint = f"tcp/127.0.0.1:{free_port()}"          # where sim view reaches the robot
+    sim_fox = {None: [], IN_ROBOT: ["--foxglove", f"127.0.0.1:{fox_port}"], OWN_PROCESS: ["--listen", view_endpoint]}[foxglove]
+    view = None
     listen_ros = ros_rate is not None and not ros_policy      # someone listens: the face's puts really leave
     ros_samples = [0]
     with _Topology(topology) as topo:
@@ -389,6 +394,9 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                           str(settings.duration + settings.warmup), "--rate", str(settings.rate), "--start", start,
                           "--pushes", pushes, "--tick-log", str(log), *topo.args(listener=False), *sim_ros, *sim_fox,
                           *where.args("robot"), stderr=subprocess.PIPE)
+                if foxglove == OWN_PROCESS:
+                    view = python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{fox_port}",
+                                          "--connect", view_endpoint, stderr=subprocess.DEVNULL)
                 watcher = _FoxgloveWatcher(fox_port, settings.duration) if foxglove else None
                 while sim.poll() is None:       # the policy's CPU over the window in which it serves states
                     time.sleep(1.0)
@@ -402,8 +410,10 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                 if watcher is not None:
                     watcher.thread.join(10)
         finally:
-            policy.send_signal(signal.SIGINT)
-            policy.wait(timeout=20)
+            for p in (view, policy):
+                if p is not None:
+                    p.send_signal(signal.SIGINT)
+                    p.wait(timeout=20)
     stats = sim_stats(sim, sim_err)
     d = read_tick_log(log)
     k0 = int(settings.warmup * settings.rate)
@@ -502,24 +512,25 @@ def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: P
     for rate in (settings.rate, 100.0):
         say(f"ROS 2 loop (sim run --ros2 --ros-rate {rate:g} + serve start --ros2)")
         loops[f"{rate:g}"] = _loop(settings, model, target, tmp, "peer", ros_rate=rate, ros_policy=True, where=where)
-    short = dataclasses.replace(settings, duration=settings.duration / FACE_ROUNDS)
-    pairs = []
-    for k in range(FACE_ROUNDS):
-        say(f"faces off / on (Foxglove view with a subscribed client + ROS 2 face at 100 Hz, listened to), round "
-            f"{k + 1} of {FACE_ROUNDS}")
-        pairs.append((_loop(short, model, target, tmp, "peer", where=where),
-                      _loop(short, model, target, tmp, "peer", ros_rate=100.0, foxglove=True, where=where)))
-    faces = {"rounds": FACE_ROUNDS, "duration_s_each": short.duration,
-             "late_share_off": [off["late_share"] for off, _ in pairs],
-             "late_share_on": [on["late_share"] for _, on in pairs],
-             "p50_ms_off": [off["p50"] for off, _ in pairs], "p50_ms_on": [on["p50"] for _, on in pairs],
-             "cpu_sim_off": [off["cpu_percent"]["sim"] for off, _ in pairs],
-             "cpu_sim_on": [on["cpu_percent"]["sim"] for _, on in pairs],
-             "tick_cpu_p50_off": [_tick_total(off, "p50") for off, _ in pairs],
-             "tick_cpu_p50_on": [_tick_total(on, "p50") for _, on in pairs],
-             "ros2_samples_to_listener": [on["ros2_samples_to_listener"] for _, on in pairs],
-             "foxglove_messages_to_client": [on["foxglove_messages_to_client"] for _, on in pairs],
-             "median_late_share_added": float(np.median([on["late_share"] - off["late_share"] for off, on in pairs]))}
+    short = dataclasses.replace(settings, duration=settings.duration / settings.face_rounds)
+    rounds = []
+    for k in range(settings.face_rounds):
+        say(f"faces off / on (the ROS 2 face at 100 Hz, listened to, and the Foxglove view with a subscribed client, "
+            f"in the robot's process, then in sim view's), round {k + 1} of {settings.face_rounds}")
+        rounds.append({"off": _loop(short, model, target, tmp, "peer", where=where),
+                       **{view: _loop(short, model, target, tmp, "peer", ros_rate=100.0, foxglove=view, where=where)
+                          for view in (IN_ROBOT, OWN_PROCESS)}})
+    faces = {"rounds": settings.face_rounds, "duration_s_each": short.duration}
+    for name in ("off", IN_ROBOT, OWN_PROCESS):
+        runs = [r[name] for r in rounds]
+        faces[name] = {"late_share": [x["late_share"] for x in runs], "p50_ms": [x["p50"] for x in runs],
+                       "cpu_sim": [x["cpu_percent"]["sim"] for x in runs],
+                       "tick_cpu_p50": [_tick_total(x, "p50") for x in runs]}
+        if name != "off":
+            faces[name].update(
+                ros2_samples_to_listener=[x["ros2_samples_to_listener"] for x in runs],
+                foxglove_messages_to_client=[x["foxglove_messages_to_client"] for x in runs],
+                median_late_share_added=float(np.median([r[name]["late_share"] - r["off"]["late_share"] for r in rounds])))
     return {"floor": floor, "loops": loops, "faces": faces}
 
 
@@ -579,11 +590,13 @@ def summary(r: dict) -> dict:
                        "loop_late_share": fast["late_share"],
                        "added_late_points": 100 * (fast["late_share"] - f["late_share"]),
                        "loop_100hz_p50_ms": ros["loops"]["100"]["p50"],
-                       "faces_added_late_points": 100 * ros["faces"]["median_late_share_added"]}
+                       "faces_added_late_points": 100 * ros["faces"][OWN_PROCESS]["median_late_share_added"],
+                       "faces_in_robot_added_late_points": 100 * ros["faces"][IN_ROBOT]["median_late_share_added"]}
         met[f"ROS 2 loop at 1 kHz: p50 <= {g['ros2_p50_ms']:g} ms"] = fast["p50"] <= g["ros2_p50_ms"]
         met[f"ROS 2 loop at 1 kHz: late within {g['ros2_added_late_points']:g} points of the floor's"] = (
             out["ros2"]["added_late_points"] <= g["ros2_added_late_points"])
-        met[f"faces (Foxglove view + ROS 2 face at 100 Hz) add <= {g['faces_added_late_points']:g} points of late ticks"] = (
+        met[f"faces (the Foxglove view in sim view's process + the robot's ROS 2 face at 100 Hz) add "
+            f"<= {g['faces_added_late_points']:g} points of late ticks"] = (
             out["ros2"]["faces_added_late_points"] <= g["faces_added_late_points"])
     out["goals"] = met
     return out
@@ -660,17 +673,22 @@ def markdown(r: dict) -> str:
     if "ros2" in r:
         fc = r["ros2"]["faces"]
         pct = lambda v: ", ".join(f"{100 * x:.2f}" for x in v)  # noqa: E731
-        lines += [f"Faces (the Foxglove view with a subscribed third-party client, and the ROS 2 face at 100 Hz with "
-                  f"a subscriber) on the 1 kHz JSON loop, {fc['rounds']} alternating pairs of {fc['duration_s_each']:g} s: "
-                  f"late ticks off {pct(fc['late_share_off'])} %, on {pct(fc['late_share_on'])} %; median added "
-                  f"**{100 * fc['median_late_share_added']:+.2f} points**; sim CPU off "
-                  + ", ".join(f"{x:.0f}" for x in fc["cpu_sim_off"]) + " %, on "
-                  + ", ".join(f"{x:.0f}" for x in fc["cpu_sim_on"]) + " %; tick thread CPU p50 off "
-                  + ", ".join("–" if x is None else f"{x:.0f}" for x in fc["tick_cpu_p50_off"]) + " µs, on "
-                  + ", ".join("–" if x is None else f"{x:.0f}" for x in fc["tick_cpu_p50_on"]) + " µs; messages to the "
-                  "Foxglove client " + ", ".join(str(x) for x in fc["foxglove_messages_to_client"]) + ", ROS 2 samples "
-                  "to the subscriber " + ", ".join(str(x) for x in fc["ros2_samples_to_listener"]) + ".",
-                  "",
+        ints = lambda v: ", ".join("–" if x is None else f"{x:.0f}" for x in v)  # noqa: E731
+        lines += [f"Faces on the 1 kHz JSON loop, {fc['rounds']} rounds of {fc['duration_s_each']:g} s, each round off, then "
+                  "on with the robot's ROS 2 face at 100 Hz (a subscriber listening) and the Foxglove live view (a "
+                  "subscribed third-party client) served by the robot's own process, then by `sim view`, a process of "
+                  "its own:", "",
+                  "| faces | late ticks % | median added | sim CPU % | tick thread CPU p50 µs | Foxglove messages | "
+                  "ROS 2 samples |", "|---|---|---|---|---|---|---|",
+                  f"| off | {pct(fc['off']['late_share'])} | – | {ints(fc['off']['cpu_sim'])} | "
+                  f"{ints(fc['off']['tick_cpu_p50'])} | – | – |"]
+        for name in (IN_ROBOT, OWN_PROCESS):
+            f_ = fc[name]
+            lines.append(f"| ROS 2 face + view {name} | {pct(f_['late_share'])} | "
+                         f"**{100 * f_['median_late_share_added']:+.2f} points** | {ints(f_['cpu_sim'])} | "
+                         f"{ints(f_['tick_cpu_p50'])} | {ints(f_['foxglove_messages_to_client'])} | "
+                         f"{ints(f_['ros2_samples_to_listener'])} |")
+        lines += ["",
                   "Late: the answer came after the next state was sent (ROS 2 at 100 Hz: after the next ROS 2 state); "
                   "lost: never answered (ROS 2: published over ROS 2 and never answered); skipped: states the policy "
                   "passed over because a newer one had arrived (whole run, warm-up included).", ""]
@@ -703,6 +721,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=list(TOPOLOGIES))
     r.add_argument("--no-ros2", action="store_true", help="skip the ROS 2 loops and the faces pairs")
     r.add_argument("--unpinned", action="store_true", help="let the scheduler place every process (module doc)")
+    r.add_argument("--face-rounds", type=int, default=BenchSettings.face_rounds)
     args = p.parse_args(argv)
     if args.role == "echo":
         _echo(args)
@@ -710,7 +729,7 @@ def main(argv: list[str] | None = None) -> int:
         _ping(args)
     else:
         settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), ros2=not args.no_ros2,
-                                 pinned=not args.unpinned)
+                                 pinned=not args.unpinned, face_rounds=args.face_rounds)
         print(json.dumps(run(args.out, settings)["summary"], indent=2))
     return 0
 

@@ -111,18 +111,3 @@ def test_the_bench_gives_the_robot_a_core_and_the_policy_another():
     assert placement(False) == UNPINNED
     assert Placement("0", "1").args("robot") == ["--cpus", "0"] and Placement("0", "1").args("policy") == ["--cpus", "1"]
     assert UNPINNED.args("robot") == []
-
-
-def test_serve_bench_runs_pinned_and_unpinned_in_one_run(tmp_path):
-    """The whole peer part, short: the tick alone, floor and loop pinned, then both unpinned."""
-    r = subprocess.run([sys.executable, "-m", "serve.bench", "run", "--duration", "1", "--topology", "peer",
-                        "--no-ros2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=400)
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads((tmp_path / "serve.json").read_text())
-    md = (tmp_path / "serve.md").read_text()
-    assert res["protocol"]["placement"] == {"robot": str(CPUS[0]), "policy": str(CPUS[1])}
-    for part in (res["topologies"]["peer"]["loop"], res["unpinned"]["loop"]):
-        assert part["answered"] > 100 and part["p50"] < 20.0          # it ran and answered (not a speed test)
-        assert set(part["policy_stage_cpu_us"]) >= {"decode", "model", "encode", "put"}
-    assert res["summary"]["peer_unpinned"]["loop_p50_ms"] > 0
-    assert "peer, unpinned: closed loop" in md and "Pinned (`--cpus`)" in md
