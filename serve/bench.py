@@ -367,6 +367,8 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
 
+    if foxglove == OWN_PROCESS and topology != "peer":
+        raise ValueError("sim view reaches the robot on an endpoint of its own: peer topology only")
     robot = "bench"
     log = tmp / f"ticks-{topology}.bin"
     infos = []
@@ -504,7 +506,7 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
 
 def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path,
                 where: Placement = UNPINNED) -> dict:
-    """The ROS 2 loop at 1 kHz and 100 Hz next to a ROS-sized floor, then the faces in alternating pairs."""
+    """The ROS 2 loop at 1 kHz and 100 Hz next to a ROS-sized floor, then the faces in rounds (off, on two ways)."""
     say = lambda text: print(f"serve bench: {text} ...", file=sys.stderr)  # noqa: E731
     say("ROS 2: floor (zenoh ping-pong of PoseStamped / TwistStamped sizes, peer)")
     floor = _floor(settings, _ros2_sizes(), tmp, "peer", where)
