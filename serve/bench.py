@@ -20,9 +20,9 @@ the two is our own work (decode, model, limits, encode, and the robot's tick).
 
 **Placement.** On a machine with two CPUs or more, every measured process runs pinned (``--cpus``,
 :func:`sim.process.pin_to_cpus`), as the README recommends on a small machine: the robot and the floor's
-ping on CPU 0, the policy and the floor's echo on CPU 1, the router where the scheduler puts it (pinned to
-the policy's core it left more states unanswered: ``bench/results/experiments.md``). The peer floor and loop
-are measured once more unpinned (``unpinned``), in the same run, to show what the placement buys.
+ping on CPU 0; the policy, the router and the floor's echo on CPU 1 (a router left to the scheduler had more
+late ticks over six alternating pairs: ``bench/results/experiments.md``). The peer floor and loop are measured
+once more unpinned (``unpinned``), in the same run, to show what the placement buys.
 
 For every loop: p50 / p99 / max latency (state published -> command answering it received), late ticks
 (the answer came after the next state was sent), lost answers, answered commands per second, the CPU
@@ -85,8 +85,8 @@ class BenchSettings:
 
 @dataclass(frozen=True)
 class Placement:
-    """``--cpus`` of each measured process: ``robot`` for the sim and the ping, ``policy`` for the policy and
-    the echo (None: the scheduler's choice, as for the router)."""
+    """``--cpus`` of each measured process: ``robot`` for the sim and the ping, ``policy`` for the policy, the
+    router and the echo (None: the scheduler's choice)."""
     robot: str | None = None
     policy: str | None = None
 
@@ -216,17 +216,17 @@ class _Topology:
     ``args(role)``: the zenoh options of a role's command line (``listener`` is the side that others
     reach in peer mode); ``endpoint``: where the test's own session connects."""
 
-    def __init__(self, name: str):
+    def __init__(self, name: str, where: Placement = UNPINNED):
         from sim.bus.transport import free_port
 
-        self.name, self.port = name, free_port()
+        self.name, self.port, self.where = name, free_port(), where
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.router: subprocess.Popen | None = None
 
     def __enter__(self) -> "_Topology":
         if self.name == "router":
             self.router = python_process("-m", "serve.cli", "router", "--listen", self.endpoint,
-                                         stderr=subprocess.DEVNULL)
+                                         *self.where.args("policy"), stderr=subprocess.DEVNULL)
             time.sleep(1.0)
         return self
 
@@ -246,7 +246,7 @@ class _Topology:
 
 def _floor(settings: BenchSettings, sizes: tuple[int, int], tmp: Path, topology: str,
            where: Placement = UNPINNED) -> dict:
-    with _Topology(topology) as topo:
+    with _Topology(topology, where) as topo:
         echo = python_process("-m", "serve.bench", "echo", "--mode", topology,
                    "--listen" if topology == "peer" else "--connect", topo.endpoint,
                    "--reply-size", str(sizes[1]), *where.args("policy"), stdout=subprocess.PIPE)
@@ -380,7 +380,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
     view = None
     listen_ros = ros_rate is not None and not ros_policy      # someone listens: the face's puts really leave
     ros_samples = [0]
-    with _Topology(topology) as topo:
+    with _Topology(topology, where) as topo:
         policy = python_process("-m", "serve.cli", "start", "--model", str(model), "--robot", robot,
                                 *topo.args(listener=True), *(["--ros2"] if ros_policy else []), *where.args("policy"),
                                 stderr=subprocess.DEVNULL)
@@ -619,9 +619,8 @@ def _skipped(loop: dict) -> str:
 def _placement_text(where: dict) -> str:
     if not where.get("robot"):
         return "Every process placed by the scheduler (unpinned)."
-    return (f"Pinned (`--cpus`): the robot and the ping on CPU {where['robot']}, the policy and the echo on CPU "
-            f"{where['policy']}, the router unpinned; the `unpinned` rows are the same peer floor and loop left to "
-            "the scheduler.")
+    return (f"Pinned (`--cpus`): the robot and the ping on CPU {where['robot']}; the policy, the router and the echo "
+            f"on CPU {where['policy']}; the `unpinned` rows are the same peer floor and loop left to the scheduler.")
 
 
 def markdown(r: dict) -> str:

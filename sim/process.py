@@ -33,7 +33,7 @@ a node's memory returns to its working set after a burst. The hot paths allocate
 **A core of its own** (:func:`pin_to_cpus`, ``--cpus`` on ``sim run``, ``serve start`` and ``serve router``).
 On a small machine the robot and the policy each wake a thousand times a second; left to the scheduler,
 their threads and zenoh's migrate between the cores at every wake-up and start from cold caches on the
-other one. Pinned (the robot on one core, the policy on the other) the same loop costs a
+other one. Pinned (the robot on one core, the policy and a router on the other) the same loop costs a
 fifth less CPU and its late ticks drop several-fold (``bench/results/experiments.md``: pinning). Every
 thread of the process is pinned, and every thread it starts inherits the set; a process that gives way
 (below) takes every core back, since it runs only when a core is idle anyway.
@@ -209,7 +209,7 @@ def add_cpu_argument(parser) -> None:
     """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`)."""
     parser.add_argument("--cpus", default=None, metavar="LIST",
                         help="run every thread on these CPUs, e.g. 0 or 1,3 (default: any). On a small machine, "
-                             "give the robot a core of its own and the policy the other")
+                             "give the robot a core of its own and the policy and the router the other")
 
 
 def _threads() -> list[int]:
