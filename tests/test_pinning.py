@@ -61,7 +61,7 @@ def test_a_router_runs_every_thread_on_its_cpus_zenohs_included():
         p.wait(timeout=20)
 
 
-def test_the_robot_ticks_on_its_cpu_and_says_so(tmp_path):
+def test_the_robot_ticks_on_its_cpu_and_says_so():
     p = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robot", "pin", "--duration", "3", "--cpus", LAST,
                           "--listen", f"tcp/127.0.0.1:{free_port()}"], stderr=subprocess.PIPE, text=True)
     err = ""
