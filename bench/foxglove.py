@@ -45,7 +45,7 @@ VIEWS = (NONE, IN_ROBOT, OWN_PROCESS)
 
 
 def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
-    from serve.bench import python_process, sim_stats
+    from serve.bench import python_process, sim_stats, sim_view_process
     from serve.policy import wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
     from sim.ticklog import read_tick_log
@@ -68,8 +68,7 @@ def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
             args += ["--listen", f"tcp/127.0.0.1:{vport}"]
         sim = python_process(*args, stderr=subprocess.PIPE)
         if view == OWN_PROCESS:
-            viewer = python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{fport}",
-                                    "--connect", f"tcp/127.0.0.1:{vport}", stderr=subprocess.DEVNULL)
+            viewer = sim_view_process(robot, fport, f"tcp/127.0.0.1:{vport}")
         if view != NONE:
             channels = asyncio.run(_watch(fport, viewer or sim, s))
         _, err = sim.communicate(timeout=s.duration * 5 + 120)

@@ -210,6 +210,12 @@ def python_process(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *args], env=env, text=True, **kw)
 
 
+def sim_view_process(robot: str, foxglove_port: int, robot_endpoint: str) -> subprocess.Popen:
+    """``sim view`` of ``robot``, reached on ``robot_endpoint``, serving Foxglove on 127.0.0.1:``foxglove_port``."""
+    return python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{foxglove_port}",
+                          "--connect", robot_endpoint, stderr=subprocess.DEVNULL)
+
+
 class _Topology:
     """Where the two measured processes meet: directly (peer) or through a router process (router).
 
@@ -397,8 +403,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                           "--pushes", pushes, "--tick-log", str(log), *topo.args(listener=False), *sim_ros, *sim_fox,
                           *where.args("robot"), stderr=subprocess.PIPE)
                 if foxglove == OWN_PROCESS:
-                    view = python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{fox_port}",
-                                          "--connect", view_endpoint, stderr=subprocess.DEVNULL)
+                    view = sim_view_process(robot, fox_port, view_endpoint)
                 watcher = _FoxgloveWatcher(fox_port, settings.duration) if foxglove else None
                 while sim.poll() is None:       # the policy's CPU over the window in which it serves states
                     time.sleep(1.0)
@@ -551,6 +556,17 @@ def _policy_total(part: dict, q: str = "p50") -> float | None:
     return float(t["total"][q])
 
 
+def _loop_against_floor(part: dict) -> dict:
+    """A loop's figures next to its floor's (``part``: {"floor", "loop"})."""
+    f, l_ = part["floor"], part["loop"]
+    return {"floor_p50_ms": f["p50"], "loop_p50_ms": l_["p50"], "added_p50_ms": l_["p50"] - f["p50"],
+            "floor_late_share": f["late_share"], "loop_late_share": l_["late_share"],
+            "added_late_points": 100 * (l_["late_share"] - f["late_share"]), "lost": l_["lost"],
+            "answered_per_s": l_["answered_per_s"], "policy_path_p50_us": l_["policy_internal_us"]["p50"],
+            "tick_cpu_p50_us": _tick_total(l_), "policy_cpu_p50_us": _policy_total(l_),
+            "cpu_percent": {**{f"floor {k}": v for k, v in f["cpu_percent"].items()}, **l_["cpu_percent"]}}
+
+
 def summary(r: dict) -> dict:
     """The figures the goals are about, and whether each is met (None: not measured)."""
     g, out, met = GOALS, {}, {}
@@ -559,13 +575,8 @@ def summary(r: dict) -> dict:
     met[f"sim tick CPU (publish + control + physics), no policy, median <= {g['tick_cpu_p50_us']:g} µs"] = (
         None if tick is None else tick <= g["tick_cpu_p50_us"])
     for name, part in r["topologies"].items():
-        f, l_ = part["floor"], part["loop"]
-        s = out[name] = {"floor_p50_ms": f["p50"], "loop_p50_ms": l_["p50"], "added_p50_ms": l_["p50"] - f["p50"],
-                         "floor_late_share": f["late_share"], "loop_late_share": l_["late_share"],
-                         "added_late_points": 100 * (l_["late_share"] - f["late_share"]), "lost": l_["lost"],
-                         "answered_per_s": l_["answered_per_s"], "policy_path_p50_us": l_["policy_internal_us"]["p50"],
-                         "tick_cpu_p50_us": _tick_total(l_), "policy_cpu_p50_us": _policy_total(l_),
-                         "cpu_percent": {**{f"floor {k}": v for k, v in f["cpu_percent"].items()}, **l_["cpu_percent"]}}
+        l_ = part["loop"]
+        s = out[name] = _loop_against_floor(part)
         if name == "peer":
             met[f"peer: p50 within {g['peer_added_p50_ms']:g} ms of the floor"] = s["added_p50_ms"] <= g["peer_added_p50_ms"]
             met[f"peer: late ticks within {g['peer_added_late_points']:g} point of the floor's"] = (
@@ -579,12 +590,7 @@ def summary(r: dict) -> dict:
             met[f"router: >= {g['router_answered_per_s']:g} answered commands/s (pushes: {l_['pushes']})"] = (
                 s["answered_per_s"] >= g["router_answered_per_s"])
     if "unpinned" in r:
-        f, l_ = r["unpinned"]["floor"], r["unpinned"]["loop"]
-        out["peer_unpinned"] = {"floor_p50_ms": f["p50"], "loop_p50_ms": l_["p50"], "added_p50_ms": l_["p50"] - f["p50"],
-                                "floor_late_share": f["late_share"], "loop_late_share": l_["late_share"],
-                                "lost": l_["lost"], "policy_path_p50_us": l_["policy_internal_us"]["p50"],
-                                "tick_cpu_p50_us": _tick_total(l_), "policy_cpu_p50_us": _policy_total(l_),
-                                "cpu_percent": l_["cpu_percent"]}
+        out["peer_unpinned"] = _loop_against_floor(r["unpinned"])
     if "ros2" in r:
         ros, f = r["ros2"], r["ros2"]["floor"]
         fast = ros["loops"][f"{r['protocol']['rate_hz']:g}"]
@@ -629,6 +635,7 @@ def markdown(r: dict) -> str:
                                 f"{100 * d['late_share']:.2f} % | {d['lost']}{_skipped(d)} | "
                                 f"{d.get('answered_per_s', float('nan')):.0f} | {cpu} |")
     cpu = lambda d: ", ".join(f"{k} {v:.0f} %" for k, v in d["cpu_percent"].items())  # noqa: E731
+    floor_row = lambda name, f: row(name, {**f, "answered_per_s": f["ticks"] / p["duration_s"]}, cpu(f))  # noqa: E731
     tick_stages, policy_stages = ("publish", "control", "physics"), ("decode", "model", "encode", "put")
     lines = [
         f"# serve bench: state -> command latency at {p['rate_hz']:g} Hz over zenoh (loopback)",
@@ -644,17 +651,15 @@ def markdown(r: dict) -> str:
     for topology, part in r["topologies"].items():
         f, l_ = part["floor"], part["loop"]
         pushes = f", pushes {l_['pushes']}" if l_["pushes"] != "none" else ""
-        lines += [row(f"{topology}: floor, bare zenoh ping-pong", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
-                      cpu(f)),
+        lines += [floor_row(f"{topology}: floor, bare zenoh ping-pong", f),
                   row(f"{topology}: closed loop, sim run + serve start{pushes}", l_, cpu(l_))]
     if "unpinned" in r:
         f, l_ = r["unpinned"]["floor"], r["unpinned"]["loop"]
-        lines += [row("peer, unpinned: floor", {**f, "answered_per_s": f["ticks"] / p["duration_s"]}, cpu(f)),
+        lines += [floor_row("peer, unpinned: floor", f),
                   row("peer, unpinned: closed loop", l_, cpu(l_))]
     if "ros2" in r:
         f = r["ros2"]["floor"]
-        lines.append(row("ROS 2: floor, bare zenoh ping-pong (ROS sizes)", {**f, "answered_per_s": f["ticks"] / p["duration_s"]},
-                         cpu(f)))
+        lines.append(floor_row("ROS 2: floor, bare zenoh ping-pong (ROS sizes)", f))
         for k, v in r["ros2"]["loops"].items():
             lines.append(row(f"ROS 2 loop, topics at {k} Hz", v, cpu(v)))
     lines += ["", "Thread CPU per stage, medians in µs (sampled every 7th tick / state):", "",

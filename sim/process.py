@@ -60,7 +60,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
-from typing import Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 log = logging.getLogger("sim.process")
 _M_MMAP_THRESHOLD = -3          # mallopt parameter number (malloc.h)
@@ -219,12 +219,17 @@ def _threads() -> list[int]:
         return [0]                                                   # 0: the calling thread
 
 
-def _set_affinity_of_every_thread(cpus: Iterable[int]) -> None:
+def _for_every_thread(apply: Callable[[int], None]) -> None:
+    """``apply(tid)`` to every thread of this process (Linux schedules threads, not processes)."""
     for tid in _threads():
         try:
-            os.sched_setaffinity(tid, cpus)
+            apply(tid)
         except ProcessLookupError:                                   # a thread that has ended since
             pass
+
+
+def _set_affinity_of_every_thread(cpus: Iterable[int]) -> None:
+    _for_every_thread(lambda tid: os.sched_setaffinity(tid, cpus))
 
 
 def pin_to_cpus(text: str | None) -> frozenset[int] | None:
@@ -249,13 +254,8 @@ def take_only_idle_cpu() -> str:
         _set_affinity_of_every_thread(range(os.cpu_count() or 1))
     except OSError:
         pass
-    tids = _threads()
     try:
-        for tid in tids:
-            try:
-                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
-            except ProcessLookupError:                               # a thread that has ended since
-                pass
+        _for_every_thread(lambda tid: os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0)))
         return "SCHED_IDLE"
     except (AttributeError, OSError):
         try:
