@@ -18,11 +18,13 @@ the two is our own work (decode, model, limits, encode, and the robot's tick).
    (:mod:`bench.foxglove_client`) served by the robot's own process; on, with the view served by ``sim
    view``, a process of its own. The median over the rounds of the added share of late ticks, for each.
 
-**Placement.** On a machine with two CPUs or more, every measured process runs pinned (``--cpus``,
-:func:`sim.process.pin_to_cpus`), as the README recommends on a small machine: the robot and the floor's
-ping on CPU 0; the policy, the router and the floor's echo on CPU 1 (a router left to the scheduler had more
-late ticks over six alternating pairs: ``bench/results/experiments.md``). The peer floor and loop are measured
-once more unpinned (``unpinned``), in the same run, to show what the placement buys.
+**Placement.** Every measured process runs as the README recommends on a small machine. On two CPUs or more
+it is pinned (``--cpus``, :func:`sim.process.pin_to_cpus`): the robot and the floor's ping on CPU 0; the
+policy, the router and the floor's echo on CPU 1 (a router left to the scheduler had more late ticks over six
+alternating pairs: ``bench/results/experiments.md``). Each holds the CPUs awake (``--cpu-latency 0``,
+:func:`sim.process.cpu_wake_latency`) where this process may make that request; where it may not, the run says
+so and goes on without. The peer floor and loop are measured once more with the commands' defaults (no pin, no
+request: ``defaults``), in the same run, to show what the two buy.
 
 For every loop: p50 / p99 / max latency (state published -> command answering it received), late ticks
 (the answer came after the next state was sent), lost answers, answered commands per second, the CPU
@@ -80,30 +82,44 @@ class BenchSettings:
     ros2: bool = True           # the ROS 2 loops and the faces pairs (peer)
     pushes: str = "human"       # through the router: the deployment's scripted pushes
     pinned: bool = True         # the processes on cores of their own (module doc), where there are two
+    cpu_latency: int | None = 0  # µs of CPU wake-up latency the processes request (module doc); None: none
     face_rounds: int = 3        # faces off / on rounds, ``duration / face_rounds`` s each
 
 
 @dataclass(frozen=True)
 class Placement:
-    """``--cpus`` of each measured process: ``robot`` for the sim and the ping, ``policy`` for the policy, the
-    router and the echo (None: the scheduler's choice)."""
+    """How each measured process runs: ``--cpus`` of ``robot`` (the sim and the ping) and of ``policy`` (the
+    policy, the router and the echo; None: the scheduler's choice), and the ``--cpu-latency`` every one of them
+    holds (None: no request)."""
     robot: str | None = None
     policy: str | None = None
+    cpu_latency: int | None = None
 
     def args(self, role: str) -> list[str]:
         cpus = {"robot": self.robot, "policy": self.policy}[role]
-        return [] if cpus is None else ["--cpus", cpus]
+        return ([] if cpus is None else ["--cpus", cpus]) + (
+            [] if self.cpu_latency is None else ["--cpu-latency", str(self.cpu_latency)])
 
 
-UNPINNED = Placement()
+DEFAULTS = Placement()      # the commands as they start without options
 
 
-def placement(pinned: bool) -> Placement:
-    """The robot on the first CPU this process may use, the policy on the second; unpinned with fewer."""
+def placement(pinned: bool, cpu_latency: int | None = None) -> Placement:
+    """The robot on the first CPU this process may use, the policy on the second (unpinned with fewer), each
+    holding ``cpu_latency`` if this process may request it (otherwise none, said on stderr)."""
+    if cpu_latency is not None:
+        from sim.process import cpu_wake_latency
+
+        try:
+            with cpu_wake_latency(cpu_latency):
+                pass
+        except OSError as e:
+            print(f"serve bench: {e}; measuring without it", file=sys.stderr)
+            cpu_latency = None
     cpus = sorted(os.sched_getaffinity(0))
     if not pinned or len(cpus) < 2:
-        return UNPINNED
-    return Placement(robot=str(cpus[0]), policy=str(cpus[1]))
+        return Placement(cpu_latency=cpu_latency)
+    return Placement(robot=str(cpus[0]), policy=str(cpus[1]), cpu_latency=cpu_latency)
 
 
 def _ros2_sizes() -> tuple[int, int]:
@@ -140,7 +156,7 @@ def _echo(args: argparse.Namespace) -> None:
     from sim.bus.transport import ZenohOptions, open_session
     from sim.process import pin_to_cpus
 
-    pin_to_cpus(args.cpus)
+    pin_to_cpus(args.cpus)                                            # the latency: main()
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -173,7 +189,7 @@ def _ping(args: argparse.Namespace) -> None:
     from sim.pacer import Pacer
     from sim.process import pin_to_cpus
 
-    pin_to_cpus(args.cpus)
+    pin_to_cpus(args.cpus)                                            # the latency: main()
     n = int(round((args.duration + args.warmup) * args.rate))
     sent = np.full(n, np.nan)
     got = np.full(n, np.nan)
@@ -222,7 +238,7 @@ class _Topology:
     ``args(role)``: the zenoh options of a role's command line (``listener`` is the side that others
     reach in peer mode); ``endpoint``: where the test's own session connects."""
 
-    def __init__(self, name: str, where: Placement = UNPINNED):
+    def __init__(self, name: str, where: Placement = DEFAULTS):
         from sim.bus.transport import free_port
 
         self.name, self.port, self.where = name, free_port(), where
@@ -251,7 +267,7 @@ class _Topology:
 
 
 def _floor(settings: BenchSettings, sizes: tuple[int, int], tmp: Path, topology: str,
-           where: Placement = UNPINNED) -> dict:
+           where: Placement = DEFAULTS) -> dict:
     with _Topology(topology, where) as topo:
         echo = python_process("-m", "serve.bench", "echo", "--mode", topology,
                    "--listen" if topology == "peer" else "--connect", topo.endpoint,
@@ -313,7 +329,7 @@ def _velocity_cost_us(model_path: Path) -> float:
     return (time.thread_time() - t0) / 2000 * 1e6
 
 
-def _sim_alone(settings: BenchSettings, tmp: Path, where: Placement = UNPINNED) -> dict:
+def _sim_alone(settings: BenchSettings, tmp: Path, where: Placement = DEFAULTS) -> dict:
     """``sim run`` at the rate with nobody commanding it: the tick's own cost."""
     from sim.bus.transport import free_port
 
@@ -364,7 +380,7 @@ class _FoxgloveWatcher:
 
 def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, topology: str,
           ros_rate: float | None = None, ros_policy: bool = False, pushes: str = "none",
-          foxglove: str | None = None, where: Placement = UNPINNED) -> dict:
+          foxglove: str | None = None, where: Placement = DEFAULTS) -> dict:
     """One closed-loop run. ``ros_rate``: the robot is a ROS 2 node too, publishing at that rate (to a
     subscriber in this process when the policy is the JSON one); ``ros_policy``: the policy is ROS 2's;
     ``foxglove``: the live view, to a subscribed third-party client — :data:`IN_ROBOT` served by the robot's
@@ -469,8 +485,9 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
         else:
             from learn import load_model
             model, target = settings.model, np.asarray(load_model(settings.model).target)
-        where = placement(settings.pinned)
-        pins = "" if where == UNPINNED else f", robot on CPU {where.robot}, policy on CPU {where.policy}"
+        where = placement(settings.pinned, settings.cpu_latency)
+        pins = "" if where.robot is None else f", robot on CPU {where.robot}, policy on CPU {where.policy}"
+        pins += "" if where.cpu_latency is None else f", CPU latency {where.cpu_latency} µs"
         say(f"the tick alone (sim run, no policy, {d:g} s at {r:g} Hz{pins})")
         alone = _sim_alone(settings, tmp, where)
         for topology in settings.topologies:
@@ -480,10 +497,10 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
             say(f"{topology}: closed loop (sim run + serve start{', pushes ' + pushes if pushes != 'none' else ''})")
             loop = _loop(settings, model, target, tmp, topology, pushes=pushes, where=where)
             parts[topology] = {"floor": floor, "loop": loop}
-        unpinned = None
-        if where != UNPINNED and "peer" in settings.topologies:
-            say("peer, unpinned: floor and closed loop, for comparison")
-            unpinned = {"floor": _floor(settings, sizes, tmp, "peer"),
+        defaults = None
+        if where != DEFAULTS and "peer" in settings.topologies:
+            say("peer, the commands' defaults: floor and closed loop, for comparison")
+            defaults = {"floor": _floor(settings, sizes, tmp, "peer"),
                         "loop": _loop(settings, model, target, tmp, "peer")}
         ros = (_ros2_parts(settings, model, target, tmp, where) if settings.ros2 and "peer" in settings.topologies
                else None)
@@ -499,8 +516,8 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
         "topologies": parts,
         "model_velocity_us": velocity_us,
     }
-    if unpinned is not None:
-        result["unpinned"] = unpinned
+    if defaults is not None:
+        result["defaults"] = defaults
     if ros is not None:
         result["ros2"] = ros
     result["summary"] = summary(result)
@@ -510,7 +527,7 @@ def run(out_dir: str | Path = "bench/results", settings: BenchSettings = BenchSe
 
 
 def _ros2_parts(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path,
-                where: Placement = UNPINNED) -> dict:
+                where: Placement = DEFAULTS) -> dict:
     """The ROS 2 loop at 1 kHz and 100 Hz next to a ROS-sized floor, then the faces in rounds (off, on two ways)."""
     say = lambda text: print(f"serve bench: {text} ...", file=sys.stderr)  # noqa: E731
     say("ROS 2: floor (zenoh ping-pong of PoseStamped / TwistStamped sizes, peer)")
@@ -589,8 +606,8 @@ def summary(r: dict) -> dict:
                 s["added_late_points"] <= g["router_added_late_points"])
             met[f"router: >= {g['router_answered_per_s']:g} answered commands/s (pushes: {l_['pushes']})"] = (
                 s["answered_per_s"] >= g["router_answered_per_s"])
-    if "unpinned" in r:
-        out["peer_unpinned"] = _loop_against_floor(r["unpinned"])
+    if "defaults" in r:
+        out["peer_defaults"] = _loop_against_floor(r["defaults"])
     if "ros2" in r:
         ros, f = r["ros2"], r["ros2"]["floor"]
         fast = ros["loops"][f"{r['protocol']['rate_hz']:g}"]
@@ -624,9 +641,17 @@ def _skipped(loop: dict) -> str:
 
 def _placement_text(where: dict) -> str:
     if not where.get("robot"):
-        return "Every process placed by the scheduler (unpinned)."
-    return (f"Pinned (`--cpus`): the robot and the ping on CPU {where['robot']}; the policy, the router and the echo "
-            f"on CPU {where['policy']}; the `unpinned` rows are the same peer floor and loop left to the scheduler.")
+        text = "Every process placed by the scheduler (unpinned)"
+    else:
+        text = (f"Pinned (`--cpus`): the robot and the ping on CPU {where['robot']}; the policy, the router and the "
+                f"echo on CPU {where['policy']}")
+    if where.get("cpu_latency") is None:
+        text += "; no CPU latency request (the CPUs sleep when idle)"
+    else:
+        text += f"; every process holds `--cpu-latency {where['cpu_latency']}` (idle CPUs poll instead of sleeping)"
+    if where.get("robot") or where.get("cpu_latency") is not None:
+        text += "; the `defaults` rows are the same peer floor and loop started without either option"
+    return text + "."
 
 
 def markdown(r: dict) -> str:
@@ -653,10 +678,10 @@ def markdown(r: dict) -> str:
         pushes = f", pushes {l_['pushes']}" if l_["pushes"] != "none" else ""
         lines += [floor_row(f"{topology}: floor, bare zenoh ping-pong", f),
                   row(f"{topology}: closed loop, sim run + serve start{pushes}", l_, cpu(l_))]
-    if "unpinned" in r:
-        f, l_ = r["unpinned"]["floor"], r["unpinned"]["loop"]
-        lines += [floor_row("peer, unpinned: floor", f),
-                  row("peer, unpinned: closed loop", l_, cpu(l_))]
+    if "defaults" in r:
+        f, l_ = r["defaults"]["floor"], r["defaults"]["loop"]
+        lines += [floor_row("peer, defaults: floor", f),
+                  row("peer, defaults: closed loop", l_, cpu(l_))]
     if "ros2" in r:
         f = r["ros2"]["floor"]
         lines.append(floor_row("ROS 2: floor, bare zenoh ping-pong (ROS sizes)", f))
@@ -668,8 +693,8 @@ def markdown(r: dict) -> str:
               f"| the tick alone (no policy; process {r['tick_alone']['cpu_us_per_tick']:.0f} µs CPU per tick) | "
               f"{_stages(r['tick_alone']['tick_cpu_us'], tick_stages)} | – | – |"]
     loops = [(f"{t}", part["loop"]) for t, part in r["topologies"].items()]
-    if "unpinned" in r:
-        loops.append(("peer, unpinned", r["unpinned"]["loop"]))
+    if "defaults" in r:
+        loops.append(("peer, defaults", r["defaults"]["loop"]))
     if "ros2" in r:
         loops += [(f"ROS 2 at {k} Hz", v) for k, v in r["ros2"]["loops"].items()]
     for name, l_ in loops:
@@ -704,6 +729,8 @@ def markdown(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sim.process import add_cpu_arguments, cpu_wake_latency
+
     p = argparse.ArgumentParser(prog="python -m serve.bench")
     sub = p.add_subparsers(dest="role", required=True)
     e = sub.add_parser("echo")
@@ -711,7 +738,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--listen")
     e.add_argument("--connect")
     e.add_argument("--reply-size", type=int, required=True)
-    e.add_argument("--cpus", default=None)
+    add_cpu_arguments(e)
     g = sub.add_parser("ping")
     g.add_argument("--mode", choices=TOPOLOGIES, default="peer")
     g.add_argument("--connect", required=True)
@@ -720,24 +747,36 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--duration", type=float, default=30.0)
     g.add_argument("--warmup", type=float, default=2.0)
     g.add_argument("--out", type=Path, required=True)
-    g.add_argument("--cpus", default=None)
+    add_cpu_arguments(g)
     r = sub.add_parser("run")
     r.add_argument("--out", type=Path, default=Path("bench/results"))
     r.add_argument("--duration", type=float, default=30.0)
     r.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=list(TOPOLOGIES))
     r.add_argument("--no-ros2", action="store_true", help="skip the ROS 2 loops and the faces pairs")
-    r.add_argument("--unpinned", action="store_true", help="let the scheduler place every process (module doc)")
+    add_placement_arguments(r)
     r.add_argument("--face-rounds", type=int, default=BenchSettings.face_rounds)
     args = p.parse_args(argv)
-    if args.role == "echo":
-        _echo(args)
-    elif args.role == "ping":
-        _ping(args)
+    if args.role in ("echo", "ping"):
+        with cpu_wake_latency(args.cpu_latency):
+            (_echo if args.role == "echo" else _ping)(args)
     else:
         settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), ros2=not args.no_ros2,
-                                 pinned=not args.unpinned, face_rounds=args.face_rounds)
+                                 face_rounds=args.face_rounds, **placement_settings(args))
         print(json.dumps(run(args.out, settings)["summary"], indent=2))
     return 0
+
+
+def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--unpinned`` and ``--cpus-asleep``: the bench's processes without the README's small-machine options."""
+    parser.add_argument("--unpinned", action="store_true",
+                        help="let the scheduler place every process (default: the robot on one CPU, the rest on another)")
+    parser.add_argument("--cpus-asleep", action="store_true",
+                        help="let idle CPUs sleep (default: every measured process holds --cpu-latency 0 where "
+                             "this user may request it)")
+
+
+def placement_settings(args: argparse.Namespace) -> dict:
+    return {"pinned": not args.unpinned, "cpu_latency": None if args.cpus_asleep else BenchSettings.cpu_latency}
 
 
 if __name__ == "__main__":

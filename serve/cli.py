@@ -27,7 +27,7 @@ from sim.bus.messages import DEFAULT_ROBOT, MAX_PAYLOAD_BYTES
 from sim.bus.transport import TransportError, add_zenoh_arguments, open_session, options_from_args
 from sim.errors import first_line
 from sim.faces.foxglove import add_foxglove_argument
-from sim.process import add_cpu_argument
+from sim.process import add_cpu_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,11 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--ros-domain", default=None, metavar="N", help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
     ros.add_argument("--ros-node", default="", metavar="NAME", help="node name (default <robot>_policy)")
     add_foxglove_argument(st)
-    add_cpu_argument(st)
+    add_cpu_arguments(st)
     add_zenoh_arguments(st)
 
     rt = sub.add_parser("router", help="run a zenoh router (default tcp/127.0.0.1:7447)")
-    add_cpu_argument(rt)
+    add_cpu_arguments(rt)
     add_zenoh_arguments(rt, mode="router")
 
     inf = sub.add_parser("info", help="print a running policy's model and statistics")
@@ -81,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--duration", type=float, default=30.0, help="s of each measurement (default %(default)s)")
     b.add_argument("--topology", nargs="+", choices=("peer", "router"), default=["peer", "router"],
                    help="peer: the processes linked directly; router: clients through a serve router (default both)")
-    b.add_argument("--unpinned", action="store_true",
-                   help="let the scheduler place every process (default: the robot on one CPU, the rest on another)")
+    from serve.bench import add_placement_arguments   # its module is light: numpy, no zenoh
+    add_placement_arguments(b)
     return p
 
 
@@ -106,50 +106,59 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.command in ("start", "router"):
-        from sim.process import pin_to_cpus, return_large_blocks_to_the_os
+        from sim.process import cpu_wake_latency, pin_to_cpus, return_large_blocks_to_the_os
 
         return_large_blocks_to_the_os()
         pin_to_cpus(args.cpus)            # a bad list: ValueError, one line (main)
-    if args.command == "start":
-        from serve.policy import NodeDied, PolicyError, PolicySettings, run
+        with cpu_wake_latency(args.cpu_latency):    # refused: OSError, one line (main)
+            return _run_node(args, stop)
+    return _run_tool(args)
 
-        limits = VelocityLimits(max_speed=args.max_speed, max_accel=args.max_accel)
-        if args.max_payload <= 0 or args.max_model_bytes <= 0 or not args.swap_time_limit > 0:
-            raise ValueError("--max-payload, --max-model-bytes and --swap-time-limit must be positive")
-        if args.model_dir is not None and not args.model_dir.is_dir():
-            raise ValueError(f"--model-dir {args.model_dir}: not a directory")
-        swap = SwapSettings(max_bytes=args.max_model_bytes, time_limit=args.swap_time_limit,
-                            model_dir=args.model_dir, check=not args.no_model_check)
-        settings = PolicySettings(model_path=args.model, robot=args.robot, limits=limits,
-                                  watchdog=args.watchdog, source=args.source, max_payload=args.max_payload,
-                                  swap=swap)
-        face = None
-        if args.ros2:
-            from serve.ros2_face import PolicyRosFace, PolicyRosSettings
-            from sim.bus.rmw_zenoh import domain_id
 
-            face = PolicyRosFace(PolicyRosSettings(domain=domain_id(args.ros_domain), pose_topic=args.pose_topic,
-                                                   cmd_topic=args.cmd_topic, frame=args.frame, node=args.ros_node),
-                                 args.robot)
-        opts = options_from_args(args)
-        views = []
-        if args.foxglove is not None:
-            from serve.foxglove import policy_face
-            views.append(policy_face(args.foxglove, limits))
-        try:
-            run(settings, lambda: open_session(opts, stop), stop, face=face, views=views)
-        except NodeDied as e:
-            print(f"serve: fatal: {first_line(e)}", file=sys.stderr)
-            return 1
-        except PolicyError as e:
-            print(f"serve: error: {first_line(e)}", file=sys.stderr)
-            return 2
-        return 0
+def _run_node(args: argparse.Namespace, stop: threading.Event) -> int:
+    """``serve router`` or ``serve start``, until ``stop``."""
     if args.command == "router":
         from serve.router import run_router
 
         run_router(options_from_args(args), stop)
         return 0
+    from serve.policy import NodeDied, PolicyError, PolicySettings, run
+
+    limits = VelocityLimits(max_speed=args.max_speed, max_accel=args.max_accel)
+    if args.max_payload <= 0 or args.max_model_bytes <= 0 or not args.swap_time_limit > 0:
+        raise ValueError("--max-payload, --max-model-bytes and --swap-time-limit must be positive")
+    if args.model_dir is not None and not args.model_dir.is_dir():
+        raise ValueError(f"--model-dir {args.model_dir}: not a directory")
+    swap = SwapSettings(max_bytes=args.max_model_bytes, time_limit=args.swap_time_limit,
+                        model_dir=args.model_dir, check=not args.no_model_check)
+    settings = PolicySettings(model_path=args.model, robot=args.robot, limits=limits,
+                              watchdog=args.watchdog, source=args.source, max_payload=args.max_payload,
+                              swap=swap)
+    face = None
+    if args.ros2:
+        from serve.ros2_face import PolicyRosFace, PolicyRosSettings
+        from sim.bus.rmw_zenoh import domain_id
+
+        face = PolicyRosFace(PolicyRosSettings(domain=domain_id(args.ros_domain), pose_topic=args.pose_topic,
+                                               cmd_topic=args.cmd_topic, frame=args.frame, node=args.ros_node),
+                             args.robot)
+    opts = options_from_args(args)
+    views = []
+    if args.foxglove is not None:
+        from serve.foxglove import policy_face
+        views.append(policy_face(args.foxglove, limits))
+    try:
+        run(settings, lambda: open_session(opts, stop), stop, face=face, views=views)
+    except NodeDied as e:
+        print(f"serve: fatal: {first_line(e)}", file=sys.stderr)
+        return 1
+    except PolicyError as e:
+        print(f"serve: error: {first_line(e)}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _run_tool(args: argparse.Namespace) -> int:
     if args.command == "info":
         from serve.policy import query_info
 
@@ -161,9 +170,9 @@ def _dispatch(args: argparse.Namespace, stop: threading.Event) -> int:
                 return 1
         return 0
     if args.command == "bench":
-        from serve.bench import BenchSettings, run as run_bench
+        from serve.bench import BenchSettings, placement_settings, run as run_bench
 
-        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), pinned=not args.unpinned)
+        settings = BenchSettings(duration=args.duration, topologies=tuple(args.topology), **placement_settings(args))
         result = run_bench(args.out, settings)
         print(json.dumps(result["summary"], indent=2))
         return 0

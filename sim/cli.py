@@ -28,7 +28,7 @@ from sim.bus.transport import TransportError, add_zenoh_arguments, open_session,
 from sim.errors import first_line
 from sim.faces.camera import add_camera_argument
 from sim.faces.foxglove import DEFAULT_HOST, DEFAULT_PORT, add_foxglove_argument, parse_endpoint
-from sim.process import add_cpu_argument
+from sim.process import add_cpu_arguments
 
 
 SMALL_MACHINE_CPUS = 4     # up to this many, a real-time robot started unpinned says how to pin it
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "mouse in --gui) instead of holding still")
     add_foxglove_argument(r)
     add_camera_argument(r)
-    add_cpu_argument(r)
+    add_cpu_arguments(r)
     r.add_argument("--tick-log", type=Path, default=None, metavar="FILE",
                    help="stream one row per tick (latency, command, position, push) to FILE (sim.ticklog)")
     a = r.add_argument_group("command authority (the robot's own bounds, whoever commands it)")
@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from sim.faces import FaceDied
     from sim.faces.camera import CameraError
     from sim.node import NodeSettings, run_node
-    from sim.process import pin_to_cpus, return_large_blocks_to_the_os
+    from sim.process import cpu_wake_latency, pin_to_cpus, return_large_blocks_to_the_os
 
     return_large_blocks_to_the_os()
     try:
@@ -167,9 +167,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         print(f"sim: error: {first_line(e)}", file=sys.stderr)
         return 2
     cpus = sorted(os.sched_getaffinity(0))
-    if args.cpus is None and not args.lockstep and 2 <= len(cpus) <= SMALL_MACHINE_CPUS:
-        logging.getLogger("sim").info("%d CPUs: give the robot a core of its own (--cpus %d here, --cpus %d on serve "
-                                      "start) and the 1 kHz loop stays on time when the machine is busy (README)",
+    if (args.cpus is None or args.cpu_latency is None) and not args.lockstep and 2 <= len(cpus) <= SMALL_MACHINE_CPUS:
+        logging.getLogger("sim").info("%d CPUs: give the robot a core of its own and keep the CPUs awake (--cpus %d "
+                                      "--cpu-latency 0 here, --cpus %d --cpu-latency 0 on serve start) and the 1 kHz "
+                                      "loop stays on time (README: 1 kHz on a small machine)",
                                       len(cpus), cpus[0], cpus[1])
     if not args.rate > 0:
         print("sim: error: --rate must be positive", file=sys.stderr)
@@ -220,7 +221,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         faces.append(robot_face(args.foxglove, task_overlay(args.task), limits))
     opts = options_from_args(args)
     try:
-        stats = run_node(settings, lambda: open_session(opts, stop), stop, faces)
+        with cpu_wake_latency(args.cpu_latency):
+            stats = run_node(settings, lambda: open_session(opts, stop), stop, faces)
     except (TransportError, ValueError, OSError, KeyError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else first_line(e)
         print(f"sim: error: {msg}", file=sys.stderr)

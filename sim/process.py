@@ -38,6 +38,16 @@ fifth less CPU and its late ticks drop several-fold (``bench/results/experiments
 thread of the process is pinned, and every thread it starts inherits the set; a process that gives way
 (below) takes every core back, since it runs only when a core is idle anyway.
 
+**CPUs kept awake** (:func:`cpu_wake_latency`, ``--cpu-latency US`` on the same three commands). Between its
+ticks a 1 kHz loop sleeps most of each millisecond, and an idle CPU halts. On a virtual machine a halted vCPU
+leaves the guest, and the tick it wakes for starts from cold caches: on this machine the same tick costs
+about 45 µs of CPU back to back, 120–145 µs with a sleep between ticks, and the wake-up itself adds tens
+of µs to every hop between two processes (``bench/results/experiments.md``: CPUs kept awake). A request on Linux's CPU latency QoS (``/dev/cpu_dma_latency``,
+the one ``cyclictest`` makes) bounds how long any CPU may take to wake; at 0 the idle CPUs poll instead
+of halting, and the same tick costs 60–70 µs. The price is that no CPU of the machine sleeps while the
+request is held (power, heat; a VM's host sees its vCPUs busy), so it is an option, not a default. The
+kernel keeps the request only while the file stays open, so it ends with the process however that ends.
+
 **Giving way** (:func:`take_only_idle_cpu`). A process that wakes periodically beside the loop — the
 camera renderer, ``sim view`` — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
 process that slept since its last burst wakes with the scheduler's credit for that sleep, and EEVDF
@@ -51,11 +61,14 @@ is busy (two CPU hogs: tick gaps of up to 250 ms with the Foxglove view's thread
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import ctypes.util
+import errno
 import logging
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -67,6 +80,8 @@ _M_MMAP_THRESHOLD = -3          # mallopt parameter number (malloc.h)
 MMAP_THRESHOLD = 128 * 1024
 STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
 FORCE_AFTER = 10.0              # s after the first signal: a process still alive then exits anyway
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+MAX_CPU_LATENCY_US = 2_000_000_000    # the kernel's "no bound" (PM_QOS_DEFAULT_VALUE)
 _POLL = 0.2                     # s: the signal thread's wait (how long it may outlive the context)
 
 
@@ -205,11 +220,60 @@ def _cpu_list(cpus: Iterable[int]) -> str:
     return ",".join(str(c) for c in sorted(cpus))
 
 
-def add_cpu_argument(parser) -> None:
-    """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`)."""
+def add_cpu_arguments(parser) -> None:
+    """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`); ``--cpu-latency US``: the
+    longest wake-up the machine's CPUs may take while the node runs (:func:`cpu_wake_latency`)."""
     parser.add_argument("--cpus", default=None, metavar="LIST",
                         help="run every thread on these CPUs, e.g. 0 or 1,3 (default: any). On a small machine, "
                              "give the robot a core of its own and the policy and the router the other")
+    parser.add_argument("--cpu-latency", type=_latency_us, default=None, metavar="US",
+                        help="while running, no CPU of the machine may take longer than US µs to wake up (Linux "
+                             "CPU latency QoS, /dev/cpu_dma_latency: needs root or write access to it). 0 keeps "
+                             "idle CPUs polling, which halves the 1 kHz loop's CPU and latency on a small or "
+                             "virtual machine, at the cost of cores that never sleep (default: no request)")
+
+
+def _latency_us(text: str) -> int:
+    try:
+        us = int(text)
+    except ValueError:
+        us = -1
+    if not 0 <= us <= MAX_CPU_LATENCY_US:
+        raise argparse.ArgumentTypeError(f"expected whole microseconds from 0 to {MAX_CPU_LATENCY_US}, got {text!r}")
+    return us
+
+
+@contextmanager
+def cpu_wake_latency(max_us: int | None, device: str = CPU_LATENCY_DEVICE) -> Iterator[int | None]:
+    """Hold a CPU latency QoS request of ``max_us`` µs (module doc) for the block; None holds nothing. The request
+    is the open file: the kernel drops it when the block closes it or the process ends. OSError naming the
+    device and what it takes when the request cannot be made (the caller asked for it: it is not skipped)."""
+    if max_us is None:
+        yield None
+        return
+    if not 0 <= max_us <= MAX_CPU_LATENCY_US:
+        raise ValueError(f"--cpu-latency {max_us}: expected whole microseconds from 0 to {MAX_CPU_LATENCY_US}")
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as e:
+        hint = " (it takes root, or write access to the device)" if e.errno in (errno.EACCES, errno.EPERM) else ""
+        raise OSError(f"--cpu-latency {max_us}: cannot request it on {device}: {e.strerror}{hint}") from None
+    try:
+        os.write(fd, struct.pack("i", max_us))       # the device takes one native 32-bit integer
+        log.info("CPU wake-up latency held at %d µs while running", max_us)
+        yield max_us
+    finally:
+        os.close(fd)
+
+
+def held_cpu_latency(device: str = CPU_LATENCY_DEVICE) -> int | None:
+    """The machine's current CPU latency bound in µs (the smallest request held; 2000000000: none), None if
+    unreadable."""
+    try:
+        with open(device, "rb") as f:
+            return struct.unpack("i", f.read(4))[0]
+    except (OSError, struct.error):
+        return None
 
 
 def _threads() -> list[int]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from serve.bench import UNPINNED, Placement, placement
+from serve.bench import DEFAULTS, Placement, placement
 from sim.bus.transport import free_port
 from sim.process import parse_cpu_list
 
@@ -84,7 +84,8 @@ def test_an_unpinned_robot_on_a_small_machine_says_how_to_pin_it():
     r = subprocess.run([sys.executable, "-m", "sim.cli", "run", "--robot", "hint", "--duration", "0.2",
                         "--listen", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    hint = f"{len(CPUS)} CPUs: give the robot a core of its own (--cpus {CPUS[0]} here, --cpus {CPUS[1]} on serve start)"
+    hint = (f"{len(CPUS)} CPUs: give the robot a core of its own and keep the CPUs awake (--cpus {CPUS[0]} "
+            f"--cpu-latency 0 here, --cpus {CPUS[1]} --cpu-latency 0 on serve start)")
     assert (hint in r.stderr) == (len(CPUS) <= 4), r.stderr
 
 
@@ -106,8 +107,11 @@ def test_a_process_that_gives_way_takes_every_core_back():
     assert out.stdout.split("] [") == [f"[{LAST}", ", ".join(map(str, CPUS)) + "]\n"]
 
 
-def test_the_bench_gives_the_robot_a_core_and_the_policy_another():
+def test_the_bench_gives_the_robot_a_core_and_the_policy_another_and_keeps_the_cpus_awake():
     assert placement(True) == Placement(robot=str(CPUS[0]), policy=str(CPUS[1]))
-    assert placement(False) == UNPINNED
+    assert placement(False) == DEFAULTS
+    assert placement(True, 0) == Placement(robot=str(CPUS[0]), policy=str(CPUS[1]), cpu_latency=0)   # root here
+    assert placement(False, 0) == Placement(cpu_latency=0)
     assert Placement("0", "1").args("robot") == ["--cpus", "0"] and Placement("0", "1").args("policy") == ["--cpus", "1"]
-    assert UNPINNED.args("robot") == []
+    assert Placement("0", "1", 0).args("policy") == ["--cpus", "1", "--cpu-latency", "0"]
+    assert DEFAULTS.args("robot") == []
