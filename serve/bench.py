@@ -16,7 +16,8 @@ the two is our own work (decode, model, limits, encode, and the robot's tick).
 5. **faces** — the peer JSON loop in rounds of three: faces off; on, with the robot's ROS 2 face at 100 Hz
    (a subscriber listening) and the Foxglove live view with a subscribed third-party client
    (:mod:`bench.foxglove_client`) served by the robot's own process; on, with the view served by ``sim
-   view``, a process of its own. The median over the rounds of the added share of late ticks, for each.
+   view``, a process of its own (pinned, on the policy's core). The median over the rounds of the added share
+   of late ticks, for each.
 
 **Placement.** Every measured process runs as the README recommends on a small machine. On two CPUs or more
 it is pinned (``--cpus``, :func:`sim.process.pin_to_cpus`): the robot and the floor's ping on CPU 0; the
@@ -226,10 +227,12 @@ def python_process(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *args], env=env, text=True, **kw)
 
 
-def sim_view_process(robot: str, foxglove_port: int, robot_endpoint: str) -> subprocess.Popen:
-    """``sim view`` of ``robot``, reached on ``robot_endpoint``, serving Foxglove on 127.0.0.1:``foxglove_port``."""
+def sim_view_process(robot: str, foxglove_port: int, robot_endpoint: str, cpus: str | None = None) -> subprocess.Popen:
+    """``sim view`` of ``robot``, reached on ``robot_endpoint``, serving Foxglove on 127.0.0.1:``foxglove_port``
+    (on ``cpus``: the policy's core, off the robot's)."""
     return python_process("-m", "sim.cli", "view", "--robot", robot, "--foxglove", f"127.0.0.1:{foxglove_port}",
-                          "--connect", robot_endpoint, stderr=subprocess.DEVNULL)
+                          "--connect", robot_endpoint, *([] if cpus is None else ["--cpus", cpus]),
+                          stderr=subprocess.DEVNULL)
 
 
 class _Topology:
@@ -419,7 +422,7 @@ def _loop(settings: BenchSettings, model: Path, target: np.ndarray, tmp: Path, t
                           "--pushes", pushes, "--tick-log", str(log), *topo.args(listener=False), *sim_ros, *sim_fox,
                           *where.args("robot"), stderr=subprocess.PIPE)
                 if foxglove == OWN_PROCESS:
-                    view = sim_view_process(robot, fox_port, view_endpoint)
+                    view = sim_view_process(robot, fox_port, view_endpoint, where.policy)
                 watcher = _FoxgloveWatcher(fox_port, settings.duration) if foxglove else None
                 while sim.poll() is None:       # the policy's CPU over the window in which it serves states
                     time.sleep(1.0)
@@ -708,7 +711,8 @@ def markdown(r: dict) -> str:
         lines += [f"Faces on the 1 kHz JSON loop, {fc['rounds']} rounds of {fc['duration_s_each']:g} s, each round off, then "
                   "on with the robot's ROS 2 face at 100 Hz (a subscriber listening) and the Foxglove live view (a "
                   "subscribed third-party client) served by the robot's own process, then by `sim view`, a process of "
-                  "its own:", "",
+                  "its own" + (f" on CPU {p['placement']['policy']}" if (p.get("placement") or {}).get("policy") else "")
+                  + ":", "",
                   "| faces | late ticks % | median added | sim CPU % | tick thread CPU p50 µs | Foxglove messages | "
                   "ROS 2 samples |", "|---|---|---|---|---|---|---|",
                   f"| off | {pct(fc['off']['late_share'])} | – | {ints(fc['off']['cpu_sim'])} | "

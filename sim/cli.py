@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--task", default=None, help="draw this task's target and reference path (e.g. reach, massage)")
     v.add_argument("--max-speed", type=float, default=VelocityLimits.max_speed,
                    help="m/s: Teleop panel twists are bounded here too (default %(default)s)")
+    add_cpu_arguments(v, latency=False)
     add_zenoh_arguments(v)
     return p
 
@@ -134,15 +135,16 @@ def _view(args: argparse.Namespace, stop: threading.Event) -> int:
     logging.basicConfig(level=logging.INFO, format="sim view: %(levelname)s: %(message)s", stream=sys.stderr)
     from sim.bus.messages import Keys
     from sim.faces.foxglove import FaceError, task_overlay, watch_robot
-    from sim.process import take_only_idle_cpu
+    from sim.process import pin_to_cpus, take_only_idle_cpu
 
     try:
         limits = VelocityLimits(max_speed=args.max_speed)
         overlay = task_overlay(args.task)
+        logging.getLogger("sim.view").info("scheduling class: %s", take_only_idle_cpu())
+        pin_to_cpus(args.cpus)            # after giving way, which takes every core back
     except (ValueError, KeyError) as e:
         print(f"sim view: error: {first_line(e)}", file=sys.stderr)
         return 2
-    logging.getLogger("sim.view").info("scheduling class: %s", take_only_idle_cpu())
     try:
         with open_session(options_from_args(args), stop) as session:
             stats = watch_robot(session, Keys(args.robot), args.foxglove, overlay, limits, stop)

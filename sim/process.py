@@ -36,7 +36,9 @@ their threads and zenoh's migrate between the cores at every wake-up and start f
 other one. Pinned (the robot on one core, the policy and a router on the other) the same loop costs a
 fifth less CPU and its late ticks drop several-fold (``bench/results/experiments.md``: pinning). Every
 thread of the process is pinned, and every thread it starts inherits the set; a process that gives way
-(below) takes every core back, since it runs only when a core is idle anyway.
+(below) takes every core back, since it runs only when a core is idle anyway, unless it is pinned itself
+(``sim view --cpus``: off the robot's core, an idle-class view cannot even evict the tick's caches while the
+robot sleeps, which matters once the CPUs are kept awake).
 
 **CPUs kept awake** (:func:`cpu_wake_latency`, ``--cpu-latency US`` on the same three commands). Between its
 ticks a 1 kHz loop sleeps most of each millisecond, and an idle CPU halts. On a virtual machine a halted vCPU
@@ -220,12 +222,15 @@ def _cpu_list(cpus: Iterable[int]) -> str:
     return ",".join(str(c) for c in sorted(cpus))
 
 
-def add_cpu_arguments(parser) -> None:
-    """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`); ``--cpu-latency US``: the
-    longest wake-up the machine's CPUs may take while the node runs (:func:`cpu_wake_latency`)."""
+def add_cpu_arguments(parser, latency: bool = True) -> None:
+    """``--cpus LIST``: the cores a node's every thread runs on (:func:`pin_to_cpus`); with ``latency``,
+    ``--cpu-latency US``: the longest wake-up the machine's CPUs may take while the node runs
+    (:func:`cpu_wake_latency`)."""
     parser.add_argument("--cpus", default=None, metavar="LIST",
                         help="run every thread on these CPUs, e.g. 0 or 1,3 (default: any). On a small machine, "
-                             "give the robot a core of its own and the policy and the router the other")
+                             "give the robot a core of its own and everything else the other")
+    if not latency:
+        return
     parser.add_argument("--cpu-latency", type=_latency_us, default=None, metavar="US",
                         help="while running, no CPU of the machine may take longer than US µs to wake up (Linux "
                              "CPU latency QoS, /dev/cpu_dma_latency: needs root or write access to it). 0 keeps "

@@ -107,6 +107,23 @@ def test_a_process_that_gives_way_takes_every_core_back():
     assert out.stdout.split("] [") == [f"[{LAST}", ", ".join(map(str, CPUS)) + "]\n"]
 
 
+def test_a_pinned_sim_view_gives_way_on_its_own_cpus_only():
+    """``sim view --cpus N``: idle class, and every thread (zenoh's, the Foxglove server's) on CPU N, off the robot's."""
+    p = subprocess.Popen([sys.executable, "-m", "sim.cli", "view", "--cpus", LAST, "--foxglove", f"127.0.0.1:{free_port()}",
+                          "--listen", f"tcp/127.0.0.1:{free_port()}"], stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while "Foxglove live view on ws:" not in line:
+            line = p.stderr.readline()
+            assert line, "sim view exited before it served"
+        threads = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
+        assert len(threads) > 3 and _thread_cpus(p.pid) == {LAST}
+        assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=20)
+
+
 def test_the_bench_gives_the_robot_a_core_and_the_policy_another_and_keeps_the_cpus_awake():
     assert placement(True) == Placement(robot=str(CPUS[0]), policy=str(CPUS[1]))
     assert placement(False) == DEFAULTS
