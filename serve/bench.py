@@ -157,7 +157,7 @@ def _echo(args: argparse.Namespace) -> None:
     from sim.bus.transport import ZenohOptions, open_session
     from sim.process import pin_to_cpus
 
-    pin_to_cpus(args.cpus)                                            # the latency: main()
+    pin_to_cpus(args.cpus)                     # the CPU latency request is held around this role, in main()
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -190,7 +190,7 @@ def _ping(args: argparse.Namespace) -> None:
     from sim.pacer import Pacer
     from sim.process import pin_to_cpus
 
-    pin_to_cpus(args.cpus)                                            # the latency: main()
+    pin_to_cpus(args.cpus)                     # the CPU latency request is held around this role, in main()
     n = int(round((args.duration + args.warmup) * args.rate))
     sent = np.full(n, np.nan)
     got = np.full(n, np.nan)

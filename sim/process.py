@@ -37,18 +37,19 @@ other one. Pinned (the robot on one core, the policy and a router on the other) 
 fifth less CPU and its late ticks drop several-fold (``bench/results/experiments.md``: pinning). Every
 thread of the process is pinned, and every thread it starts inherits the set; a process that gives way
 (below) takes every core back, since it runs only when a core is idle anyway, unless it is pinned itself
-(``sim view --cpus``: off the robot's core, an idle-class view cannot even evict the tick's caches while the
-robot sleeps, which matters once the CPUs are kept awake).
+(``sim view --cpus``: with the CPUs kept awake, an idle-class view left on the robot's core runs whenever the
+robot sleeps, and the tick then starts from the view's caches).
 
 **CPUs kept awake** (:func:`cpu_wake_latency`, ``--cpu-latency US`` on the same three commands). Between its
 ticks a 1 kHz loop sleeps most of each millisecond, and an idle CPU halts. On a virtual machine a halted vCPU
-leaves the guest, and the tick it wakes for starts from cold caches: on this machine the same tick costs
-about 45 µs of CPU back to back, 120–145 µs with a sleep between ticks, and the wake-up itself adds tens
-of µs to every hop between two processes (``bench/results/experiments.md``: CPUs kept awake). A request on Linux's CPU latency QoS (``/dev/cpu_dma_latency``,
-the one ``cyclictest`` makes) bounds how long any CPU may take to wake; at 0 the idle CPUs poll instead
-of halting, and the same tick costs 60–70 µs. The price is that no CPU of the machine sleeps while the
-request is held (power, heat; a VM's host sees its vCPUs busy), so it is an option, not a default. The
-kernel keeps the request only while the file stays open, so it ends with the process however that ends.
+leaves the guest, and the tick it wakes for starts from cold caches: on the 2-vCPU VM of
+``bench/results/experiments.md`` ("CPUs kept awake") the same tick costs about 45 µs of CPU back to back and
+120–145 µs with a sleep between ticks, and the wake-up adds tens of µs to every hop between two processes. A
+request on Linux's CPU latency QoS (``/dev/cpu_dma_latency``, the one ``cyclictest`` makes) bounds how long
+any CPU may take to wake; at 0 the idle CPUs poll instead of halting, and the same tick costs 60–70 µs. The
+price is that no CPU of the machine sleeps while the request is held (power, heat; a VM's host sees its vCPUs
+busy), so it is an option, not a default. The kernel keeps the request only while the file stays open, so it
+ends with the process however that ends.
 
 **Giving way** (:func:`take_only_idle_cpu`). A process that wakes periodically beside the loop — the
 camera renderer, ``sim view`` — runs in Linux's ``SCHED_IDLE`` class. A high nice value is not enough: a niced
@@ -234,8 +235,8 @@ def add_cpu_arguments(parser, latency: bool = True) -> None:
     parser.add_argument("--cpu-latency", type=_latency_us, default=None, metavar="US",
                         help="while running, no CPU of the machine may take longer than US µs to wake up (Linux "
                              "CPU latency QoS, /dev/cpu_dma_latency: needs root or write access to it). 0 keeps "
-                             "idle CPUs polling, which halves the 1 kHz loop's CPU and latency on a small or "
-                             "virtual machine, at the cost of cores that never sleep (default: no request)")
+                             "idle CPUs polling: on the 2-vCPU VM of bench/results it halved the 1 kHz loop's CPU "
+                             "and latency, at the cost of cores that never sleep (default: no request)")
 
 
 def _latency_us(text: str) -> int:
@@ -264,7 +265,10 @@ def cpu_wake_latency(max_us: int | None, device: str = CPU_LATENCY_DEVICE) -> It
         hint = " (it takes root, or write access to the device)" if e.errno in (errno.EACCES, errno.EPERM) else ""
         raise OSError(f"--cpu-latency {max_us}: cannot request it on {device}: {e.strerror}{hint}") from None
     try:
-        os.write(fd, struct.pack("i", max_us))       # the device takes one native 32-bit integer
+        try:
+            os.write(fd, struct.pack("i", max_us))   # the device takes one native 32-bit integer
+        except OSError as e:
+            raise OSError(f"--cpu-latency {max_us}: {device} refused the request: {e.strerror}") from None
         log.info("CPU wake-up latency held at %d µs while running", max_us)
         yield max_us
     finally:
