@@ -12,6 +12,8 @@ view with a third-party client (:mod:`bench.foxglove_client`) subscribed to ever
   minus the message's log time (the instant the robot handed the state over, or for ``sim view`` the
   instant the state arrived in the view's process): the age of what a person sees.
 
+Every process runs as the README recommends on a small machine (:func:`serve.bench.placement`): the robot on
+one core, the policy and ``sim view`` on the other, each holding ``--cpu-latency 0`` where this user may.
 Medians over the rounds; each view's late-tick difference (view − none) is taken within its round.
 Results: ``foxglove.json`` and ``foxglove.md``.
 """
@@ -19,6 +21,7 @@ Results: ``foxglove.json`` and ``foxglove.md``.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import signal
 import subprocess
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.foxglove_client import FoxgloveClient
+from serve.bench import Placement
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,7 @@ NONE, IN_ROBOT, OWN_PROCESS = "none", "in the robot", "sim view"
 VIEWS = (NONE, IN_ROBOT, OWN_PROCESS)
 
 
-def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
+def _part(model: Path, view: str, s: Settings, tmp: Path, k: int, where: Placement) -> dict:
     from serve.bench import python_process, sim_stats, sim_view_process
     from serve.policy import wait_for_policy
     from sim.bus.transport import ZenohOptions, free_port, open_session
@@ -52,14 +56,15 @@ def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
 
     port, robot, log = free_port(), "fxbench", tmp / f"ticks{k}.bin"
     policy = python_process("-m", "serve.cli", "start", "--model", str(model), "--robot", robot,
-                            "--listen", f"tcp/127.0.0.1:{port}", stderr=subprocess.DEVNULL)
+                            "--listen", f"tcp/127.0.0.1:{port}", *where.args("policy"), stderr=subprocess.DEVNULL)
     channels: dict = {}
     try:
         with open_session(ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"])) as session:
             wait_for_policy(session, robot, 30)
         fport = free_port()
         args = ["-m", "sim.cli", "run", "--robot", robot, "--duration", str(s.duration + s.warmup),
-                "--start", "0.55,0.05,0.33", "--tick-log", str(log), "--connect", f"tcp/127.0.0.1:{port}"]
+                "--start", "0.55,0.05,0.33", "--tick-log", str(log), "--connect", f"tcp/127.0.0.1:{port}",
+                *where.args("robot")]
         viewer = None
         if view == IN_ROBOT:
             args += ["--foxglove", f"127.0.0.1:{fport}"]
@@ -68,7 +73,7 @@ def _part(model: Path, view: str, s: Settings, tmp: Path, k: int) -> dict:
             args += ["--listen", f"tcp/127.0.0.1:{vport}"]
         sim = python_process(*args, stderr=subprocess.PIPE)
         if view == OWN_PROCESS:
-            viewer = sim_view_process(robot, fport, f"tcp/127.0.0.1:{vport}")
+            viewer = sim_view_process(robot, fport, f"tcp/127.0.0.1:{vport}", where.policy)
         if view != NONE:
             channels = asyncio.run(_watch(fport, viewer or sim, s))
         _, err = sim.communicate(timeout=s.duration * 5 + 120)
@@ -143,8 +148,9 @@ def hand_over_us(n: int = 200_000) -> float:
 
 
 def run(out_dir: str | Path = "bench/results", settings: Settings = Settings()) -> dict:
-    from serve.bench import bench_model
+    from serve.bench import BenchSettings, bench_model, placement
 
+    where = placement(True, BenchSettings.cpu_latency)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     parts = []
@@ -155,7 +161,7 @@ def run(out_dir: str | Path = "bench/results", settings: Settings = Settings()) 
             for view in VIEWS:
                 print(f"foxglove bench: round {i + 1}/{settings.pairs}, view: {view} "
                       f"({settings.duration:g} s at 1 kHz) ...", file=sys.stderr)
-                parts.append(_part(model, view, settings, tmp, len(parts)))
+                parts.append(_part(model, view, settings, tmp, len(parts), where))
     by_view = {v: [p for p in parts if p["view"] == v] for v in VIEWS}
     med = lambda ps, k: float(np.median([p[k] for p in ps]))   # noqa: E731
     summary = {v: {"late_share": med(ps, "late_share"), "behind_1ms_share": med(ps, "behind_1ms_share"),
@@ -166,11 +172,21 @@ def run(out_dir: str | Path = "bench/results", settings: Settings = Settings()) 
             [b["late_share"] - a["late_share"] for a, b in zip(by_view[NONE], by_view[v])]))
     summary["hand_over_us"] = hand_over_us()
     channels = {v: _channel_medians(by_view[v]) for v in (IN_ROBOT, OWN_PROCESS)}
-    result = {"settings": vars(settings), "summary": summary, "channels": channels, "parts": parts,
+    result = {"settings": vars(settings), "placement": dataclasses.asdict(where), "summary": summary, "channels": channels, "parts": parts,
               "load_avg": list(_loadavg()), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     (out_dir / "foxglove.json").write_text(json.dumps(result, indent=1))
     (out_dir / "foxglove.md").write_text(markdown(result))
     return result
+
+
+def _placement_text(where: dict | None) -> str:
+    if not where:
+        return "Every process placed by the scheduler, no CPU latency request."
+    pins = (f"The robot on CPU {where['robot']}, the policy and `sim view` on CPU {where['policy']}"
+            if where.get("robot") else "Every process placed by the scheduler")
+    awake = ("; every process holds `--cpu-latency {}`.".format(where["cpu_latency"])
+             if where.get("cpu_latency") is not None else "; no CPU latency request.")
+    return pins + awake
 
 
 def _channel_medians(parts: list[dict]) -> dict:
@@ -193,7 +209,7 @@ def markdown(r: dict) -> str:
         "",
         f"{st['pairs']} rounds of {st['duration']:g} s (no view / `sim run --foxglove` / `sim view` in a process "
         f"of its own, each view with a subscribed third-party client), medians; load average at the end "
-        f"{r['load_avg'][0]:.1f} on 2 cores.",
+        f"{r['load_avg'][0]:.1f} on 2 cores. " + _placement_text(r.get("placement")),
         "",
         "| | no view | view in the robot | `sim view` |",
         "| --- | ---: | ---: | ---: |",
