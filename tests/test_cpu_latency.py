@@ -10,17 +10,11 @@ import sys
 
 import pytest
 
+from processes import read_until
 from sim.bus.transport import free_port
 from sim.process import CPU_LATENCY_DEVICE, cpu_wake_latency, held_cpu_latency
 
 assert os.path.exists(CPU_LATENCY_DEVICE), f"these tests need Linux's CPU latency QoS device, {CPU_LATENCY_DEVICE}"
-
-
-def _wait_for(p: subprocess.Popen, text: str) -> None:
-    line = ""
-    while text not in line:
-        line = p.stderr.readline()
-        assert line, f"the process exited before it said {text!r}"
 
 
 @pytest.mark.parametrize("argv, ready", [
@@ -33,7 +27,7 @@ def test_a_node_holds_the_request_while_it_runs_and_the_kernel_drops_it_after(ar
     p = subprocess.Popen([sys.executable, "-m", *argv, "--cpu-latency", "0", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                          stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for(p, ready)
+        read_until(p, ready)
         assert held_cpu_latency() == 0
     finally:
         p.send_signal(signal.SIGINT)

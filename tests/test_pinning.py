@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from processes import read_until
 from serve.bench import DEFAULTS, Placement, placement
 from sim.bus.transport import free_port
 from sim.process import parse_cpu_list
@@ -50,10 +51,7 @@ def test_a_router_runs_every_thread_on_its_cpus_zenohs_included():
     p = subprocess.Popen([sys.executable, "-m", "serve.cli", "router", "--cpus", LAST,
                           "--listen", f"tcp/127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True)
     try:
-        line = ""
-        while "up, listening" not in line:
-            line = p.stderr.readline()
-            assert line, "serve router exited before it was up"
+        read_until(p, "up, listening")
         assert len(os.listdir(f"/proc/{p.pid}/task")) > 2          # zenoh's runtime threads are there
         assert _thread_cpus(p.pid) == {LAST}
     finally:
@@ -64,11 +62,7 @@ def test_a_router_runs_every_thread_on_its_cpus_zenohs_included():
 def test_the_robot_ticks_on_its_cpu_and_says_so():
     p = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", "--robot", "pin", "--duration", "3", "--cpus", LAST,
                           "--listen", f"tcp/127.0.0.1:{free_port()}"], stderr=subprocess.PIPE, text=True)
-    err = ""
-    while f"running on CPU {LAST}" not in err:
-        line = p.stderr.readline()
-        assert line, f"sim run ended before it pinned itself: {err}"
-        err += line
+    err = read_until(p, f"running on CPU {LAST}")
     seen: set[str] = set()
     for _ in range(5):                         # while it starts zenoh, the world and the tick
         seen |= _thread_cpus(p.pid)
@@ -112,10 +106,7 @@ def test_a_pinned_sim_view_gives_way_on_its_own_cpus_only():
     p = subprocess.Popen([sys.executable, "-m", "sim.cli", "view", "--cpus", LAST, "--foxglove", f"127.0.0.1:{free_port()}",
                           "--listen", f"tcp/127.0.0.1:{free_port()}"], stderr=subprocess.PIPE, text=True)
     try:
-        line = ""
-        while "Foxglove live view on ws:" not in line:
-            line = p.stderr.readline()
-            assert line, "sim view exited before it served"
+        read_until(p, "Foxglove live view on ws:")
         threads = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
         assert len(threads) > 3 and _thread_cpus(p.pid) == {LAST}
         assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
