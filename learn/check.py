@@ -5,8 +5,9 @@ model on a robot. All tests run on the numpy field in normalised coordinates (z 
 where the stability conditions are scale-free, over a box 10× the data's extent about its centre.
 
 Point-to-point: on ≥ 10⁵ uniform samples plus 2000 samples close to the target (|z| from 1e-6 to 1e-2):
-V > 0, V̇ = ∇V·ż < 0 and ∇V·z > 0 (no spurious critical point of V); ż(target) = 0; speed finite and
-at most ``SPEED_LIMIT``× the fastest demonstrated speed; every start of the lasa-v1 grid ends within
+V > 0, V̇ = ∇V·ż < 0 and ∇V·z > 0 (no spurious critical point of V; a field written in twisted coordinates
+z′ = Φ(z), ``learn.twist``, is asked ∇V′·z′ > 0 instead, its ``radial_cosine``); ż(target) = 0; speed finite
+and at most ``SPEED_LIMIT``× the fastest demonstrated speed; every start of the lasa-v1 grid ends within
 1 mm of the target after ``CHECK_HORIZON`` (20) mean demo durations, integrated with lasa-v1's step.
 
 Periodic: V̇ ≤ 0 on the samples; ∇g ≠ 0 on them (no equilibrium but the centre) and, when g is
@@ -138,6 +139,7 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
     worst_vdot, worst_radial, max_speed, finite = -math.inf, math.inf, 0.0, True
     demo_speed = float((motion.metadata.get("data") or {}).get("speed_max") or 0.0)
     speed_bound = SPEED_LIMIT * demo_speed if motion.kind == "discrete" and demo_speed > 0 else math.inf
+    twisted = getattr(field_, "twist", None) is not None
     n = 0
     with np.errstate(all="ignore"):
         for zc in _chunks(z, 2000 if fast else 5000):
@@ -151,8 +153,11 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
             vdot_rel = np.einsum("ij,ij->i", g, v) / np.maximum(gn * speed, 1e-300)
             if motion.kind == "discrete":
                 vdot_bad += int(np.sum(~(np.einsum("ij,ij->i", g, v) < 0)))
-                radial = np.einsum("ij,ij->i", g, zc) / np.maximum(gn * np.linalg.norm(zc, axis=1), 1e-300)
-                radial_bad += int(np.sum(~(np.einsum("ij,ij->i", g, zc) > 0)))
+                if twisted:
+                    radial = field_.radial_cosine(zc)
+                else:
+                    radial = np.einsum("ij,ij->i", g, zc) / np.maximum(gn * np.linalg.norm(zc, axis=1), 1e-300)
+                radial_bad += int(np.sum(~(radial > 0)))
                 worst_radial = min(worst_radial, float(np.nanmin(radial)))
                 v_bad += int(np.sum(~(V > 0)))
             else:
@@ -176,8 +181,9 @@ def check(motion: LearnedMotion, samples: int = FULL.samples, seed: int = 0, fas
         report.add("V > 0", f"{n - v_bad}/{n}", "all samples", v_bad == 0)
         report.add("dV/dt < 0", f"{n - vdot_bad}/{n}", "all samples", vdot_bad == 0 and finite)
         report.add("  worst cos(gradV, xdot)", f"{worst_vdot:.3g}", "< 0", worst_vdot < 0)
-        report.add("gradV . x > 0", f"{n - radial_bad}/{n}", "all samples", radial_bad == 0 and finite)
-        report.add("  worst cos(gradV, x)", f"{worst_radial:.3g}", "> 0", worst_radial > 0)
+        x = "x' (twisted)" if twisted else "x"
+        report.add(f"gradV . {x} > 0", f"{n - radial_bad}/{n}", "all samples", radial_bad == 0 and finite)
+        report.add(f"  worst cos(gradV, {x})", f"{worst_radial:.3g}", "> 0", worst_radial > 0)
         v0 = float(np.linalg.norm(field_.velocity(np.zeros((1, k))))) * motion.scale
         report.add("|xdot(target)|", f"{v0:.2e} {units}/s", "<= 1e-9 x scale", v0 <= 1e-9 * motion.scale)
     else:

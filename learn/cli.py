@@ -74,6 +74,12 @@ def fit_table(motion, model_path: str) -> str:
              + (f"  ({fitinfo['iterations']} iterations)" if fitinfo.get("iterations") else
                 f"  (closed form, {_fmt(fitinfo.get('cpu_seconds'), '.1f')} s CPU)" if "iterations" in fitinfo else "")),
             ("loss", _fmt(fitinfo.get("loss"), ".3e"))]
+    twist = fitinfo.get("twist") or {}
+    if len(twist.get("tried", ())) > 1:       # the demos come round to the target from behind (learn.twist)
+        c, (star, twisted) = twist["tried"][1], twist["reproduction_rms"][:2]
+        verdict = "kept" if twist.get("kept") else "not kept (no clear gain)"
+        rows.append(("twist", f"c = {c:g} rad per unit radius, {verdict}: reproductions {star:.3g} -> {twisted:.3g} "
+                              "rms (normalised)"))
     if motion.kind == "discrete":
         rows += [("SEA", f"{_fmt(mm('sea', 2))} {du}²"), ("Vrmse", f"{_fmt(mm('vrmse'))} {du}/s"),
                  ("DTWD", f"{_fmt(mm('dtwd'))} {du}"), ("final error", f"{_fmt(mm('final_error'))} {du}"),

@@ -27,7 +27,11 @@ activation Σφ is small) at least like e^(−2κηS(r)t), so starts the demos n
 Hole 3 (no spurious critical point of V) is closed by structure: G depends on the direction only,
 so ``∇V·z = 2 (G + δ) r² > 0`` for every z ≠ 0 (``∇V = 2(G+δ) z + r (I − u uᵀ) ∇_u G``). V is C¹,
 ∇V(0) = 0, V ≥ δ r² is radially unbounded: globally asymptotically stable. The price is that all
-level sets of V are scaled copies of one star-shaped surface.
+level sets of V are scaled copies of one star-shaped surface: a motion must cross every ray from the
+target once, inwards. Where demos do not (they come round to the target from behind), the field is
+written in twisted coordinates z′ = Φ(z) = Q(c r) z (``learn.twist``, ``twist`` = c): every formula
+above is of z′, and ż = J⁻¹ ż′(Φ(z)), V(z) = V′(Φ(z)), conjugate through the diffeomorphism Φ, with
+the same guarantees (|Φ(z)| = |z|; ∇V = Jᵀ∇V′ vanishes only at the target).
 
 Speed is bounded on bounded sets and grows at most like ``k R + Σ|W| + κ(1 + η) R`` far away.
 
@@ -44,6 +48,9 @@ Fitting (``fit_discrete``), all closed form or full-batch quasi-Newton:
    sensitivities ∂x̂/∂W carried through the rollout by the linearised step) plus the ridge objective
    of 1, from the demos' starts and from jittered copies of them (so starts beside the demos
    improve too, not only the demos' own).
+5. demos that meet a ray of the target again further out are fitted once more (1–4) in the least
+   twisted coordinates in which they do not; the twisted field is kept if its reproductions (in z)
+   track the demos clearly better (rms error at most ``TWIST_GAIN`` of the star field's).
 """
 
 from __future__ import annotations
@@ -51,11 +58,13 @@ from __future__ import annotations
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from operator import mul
 from typing import Sequence
 
 import numpy as np
+
+from learn.twist import Twist, candidate_twists
 
 try:
     from learn._discrete_point import PointQuery     # built from learn/discrete_point.c by `pip install`
@@ -64,6 +73,7 @@ except ImportError:                                  # no C compiler where it wa
 
 COMPILED_QUERY = PointQuery is not None   # whether velocity_point and velocity run compiled
 _TINY = float(np.finfo(np.float64).tiny)
+TWIST_GAIN = 0.9     # a twisted field is kept when its reproductions' rms error is at most this share of the star one's
 
 
 @dataclass
@@ -97,13 +107,17 @@ class DiscreteConfig:
     polish_stride: int = 8        # ... reproductions compared with every polish_stride-th demo sample
     polish_jitter: float = 0.02   # ... also from each demo's start moved this far (normalised) ...
     polish_copies: int = 2        # ... this many times (held-out starts: not only the demos' own)
+    twist: float = 0.0            # c of the twist Φ(z) = Q(c r) z the field is written in (learn.twist); 0: none
+    twist_axis: tuple[float, ...] = ()   # ... its unit axis in 3-D (chosen by the fit from the demos)
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("g_bandwidths", "centres", "sigmas", "ridges"):
+        for k in ("g_bandwidths", "centres", "sigmas", "ridges", "twist_axis"):
             d[k] = list(d[k])
         if math.isinf(d["offset_width"]):
             d["offset_width"] = None            # JSON has no infinity
+        if d["twist"] == 0.0:                   # untwisted: the keys of model files written before the twist
+            del d["twist"], d["twist_axis"]
         return d
 
     @classmethod
@@ -114,7 +128,8 @@ class DiscreteConfig:
         d = dict(d)
         if d.get("offset_width", None) is None:     # absent (older model files) or written as None: everywhere
             d["offset_width"] = math.inf
-        for k, typ in (("g_bandwidths", float), ("centres", int), ("sigmas", float), ("ridges", float)):
+        for k, typ in (("g_bandwidths", float), ("centres", int), ("sigmas", float), ("ridges", float),
+                       ("twist_axis", float)):
             if k in d:
                 d[k] = tuple(typ(x) for x in d[k])
         return cls(**d)
@@ -181,12 +196,16 @@ class DiscreteField:
         Q[0, :F], Q[1:, F:] = self._a, self._aOm.T
         self._Q = Q.T.copy()
         self.compiled = PointQuery is not None and d <= 64   # whether velocity_point runs compiled (C arrays: d ≤ 64)
-        self._point = self.velocity_point_numpy
+        self._star_point = self.velocity_point_numpy
         if self.compiled:
-            self._point = PointQuery(d, D, F, self._P.tobytes(), self._Wsum.tobytes(), self._Q.tobytes(),
+            self._star_point = PointQuery(d, D, F, self._P.tobytes(), self._Wsum.tobytes(), self._Q.tobytes(),
                                      np.asarray(self._ft0).tobytes(),
                                      (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R,
                                       self._offset_rate))
+        # the twist (learn.twist): every formula above is of the twisted coordinates z′ = Φ(z); the Field
+        # protocol's methods below answer in z. A bad rate or axis in a model file raises ValueError here.
+        self.twist = None if c.twist == 0.0 else Twist(c.twist, d, c.twist_axis)
+        self._point = self._star_point if self.twist is None else self._twisted_point
 
     @classmethod
     def from_arrays(cls, config: dict, arrays: dict[str, np.ndarray]) -> "DiscreteField":
@@ -249,14 +268,19 @@ class DiscreteField:
         return zdot, features, M
 
     def velocity_point(self, z: Sequence[float]) -> tuple[float, ...]:
-        """``_velocity`` for one point given and returned as plain floats: the serving path. It runs compiled
+        """ż for one point given and returned as plain floats: the serving path. ``_velocity`` runs compiled
         (``learn/discrete_point.c``, the same arithmetic on the same matrices) where that extension was built
-        (:data:`COMPILED_QUERY`), else :meth:`velocity_point_numpy`."""
+        (:data:`COMPILED_QUERY`), else :meth:`velocity_point_numpy`; a twisted field wraps it in Φ and J⁻¹."""
         return self._point(z)
 
+    def _twisted_point(self, z: Sequence[float]) -> tuple[float, ...]:
+        zt, at = self.twist.point(z)
+        return self.twist.pull_velocity_point(at, self._star_point(zt))
+
     def velocity_point_numpy(self, z: Sequence[float]) -> tuple[float, ...]:
-        """:meth:`velocity_point` in numpy: the unit layers in three products (see ``__init__``), the d-vectors in
-        plain floats (a numpy call on a 3-vector costs more than its arithmetic)."""
+        """``_velocity`` of one point of the field's own (twisted) coordinates, in numpy: the unit layers in three
+        products (see ``__init__``), the d-vectors in plain floats (a numpy call on a 3-vector costs more than its
+        arithmetic)."""
         c, D = self.cfg, self._D
         zl = [float(x) for x in z]
         r = math.hypot(*zl)
@@ -295,28 +319,48 @@ class DiscreteField:
             raise ValueError(f"discrete model: expected points of shape (N, {self.dim}), got {z.shape}")
         return z
 
-    # -- Field protocol
+    # -- Field protocol (in z: through the twist, if any)
     def velocity(self, z: np.ndarray) -> np.ndarray:
         z = self._check(z)
         if z.shape[0] == 1:
             return self.velocity_one(z[0])[None]
+        if self.twist is None:
+            return self._star_velocity(z)
+        return self.twist.pull_velocity(z, self._star_velocity(self.twist.forward(z)))
+
+    def _star_velocity(self, z: np.ndarray) -> np.ndarray:
         if self.compiled:           # ~2 µs a point (460 units), numpy 2.5–10 µs a point at every batch size
             out = np.empty_like(z, order="C")
-            self._point.many(np.ascontiguousarray(z), out)
+            self._star_point.many(np.ascontiguousarray(z), out)
             return out
         return self._velocity(z)
 
     def lyapunov(self, z: np.ndarray) -> np.ndarray:
-        return self._V_grad(self._check(z))[0]
+        z = self._check(z)
+        return self._V_grad(z if self.twist is None else self.twist.forward(z))[0]
 
     def lyapunov_grad(self, z: np.ndarray) -> np.ndarray:
-        return self._V_grad(self._check(z))[1]
+        z = self._check(z)
+        if self.twist is None:
+            return self._V_grad(z)[1]
+        return self.twist.pull_gradient(z, self._V_grad(self.twist.forward(z))[1])
+
+    def radial_cosine(self, z: np.ndarray) -> np.ndarray:
+        """cos(∇V′(z′), z′) at z′ = Φ(z) (cos(∇V, z) without a twist): positive off the target, because V′ grows
+        along every ray of the field's own coordinates; with Φ a diffeomorphism, ∇V = Jᵀ∇V′ ≠ 0 there, so the target
+        is V's only critical point (hole 3). A twisted V need not grow along the rays of z itself."""
+        z = self._check(z)
+        zt = z if self.twist is None else self.twist.forward(z)
+        g = self._V_grad(zt)[1]
+        return np.einsum("ij,ij->i", g, zt) / np.maximum(np.linalg.norm(g, axis=1) * np.linalg.norm(zt, axis=1), 1e-300)
 
     def proposal(self, z: np.ndarray) -> np.ndarray:
         """f̃(z): the proposal network alone (before the Lyapunov projection)."""
         z = self._check(z)
-        rr = (z * z).sum(1)
-        return self._proposal(z, self._features(self._units(z), rr), rr)
+        zt = z if self.twist is None else self.twist.forward(z)
+        rr = (zt * zt).sum(1)
+        ft = self._proposal(zt, self._features(self._units(zt), rr), rr)
+        return ft if self.twist is None else self.twist.pull_velocity(z, ft)
 
 
 # -- fitting ----------------------------------------------------------------------------------
@@ -559,12 +603,42 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
     """Fit the stable point-to-point DS to demos ``z[i]`` (n_i, k) (normalised) at times ``t[i]``.
 
     ``settings`` (a ``learn.train.TrainSettings``) gives the seed; ``settings.iterations`` caps the
-    L-BFGS iterations of the Lyapunov shape.
+    L-BFGS iterations of the Lyapunov shape. Demos that a star-shaped V cannot follow (they meet a ray of the
+    target again further out: ``learn.twist.candidate_twists``) are fitted a second time in twisted coordinates,
+    and of the two fields the one whose reproductions track the demos better is kept.
     """
     t0, c0 = time.monotonic(), time.process_time()
     zs, ts = _checked_demos(z, t)
     dim = zs[0].shape[1]
-    cfg = DiscreteConfig(**{**asdict(config or DiscreteConfig()), "dim": dim})
+    cfg = DiscreteConfig(**{**asdict(config or DiscreteConfig()), "dim": dim, "twist": 0.0, "twist_axis": ()})
+    fits = [_fit_star(zs, ts, cfg, settings, progress)]            # (field, iterations, loss, error)
+    for tw in candidate_twists(zs):
+        star, nit, loss, _ = _fit_star([tw.forward(z) for z in zs], ts, cfg, settings, progress)
+        twisted = DiscreteField(replace(star.cfg, twist=tw.c, twist_axis=tw.axis), star.arrays)
+        fits.append((twisted, nit, loss, _reproduction_error(twisted, zs, ts)))   # in z, as the first's
+    # a twist shears the demos and gives up V's growth along z's rays: it is kept for a clear gain only
+    field, _, loss, err = min(fits, key=lambda f: f[3] / (1.0 if f[0].twist is None else TWIST_GAIN ** 2))
+    X = np.concatenate(zs)
+    Y = np.concatenate([np.gradient(a, b, axis=0) for a, b in zip(zs, ts)])
+    keep = np.any(X != 0, axis=1)
+    X, Y = X[keep], Y[keep]
+    gV = field.lyapunov_grad(X)
+    info = {"iterations": sum(f[1] for f in fits), "loss": loss, "reproduction_rms": math.sqrt(err),
+            "seconds": time.monotonic() - t0, "cpu_seconds": time.process_time() - c0,
+            "violations": float(np.mean((gV * Y).sum(1) > 0)),
+            "vrmse_normalised": float(np.sqrt(((field.velocity(X) - Y) ** 2).sum(1).mean())),
+            "twist": {"tried": [f[0].cfg.twist for f in fits], "reproduction_rms": [math.sqrt(f[3]) for f in fits],
+                      "kept": field.cfg.twist},
+            "settings": settings.to_dict(), "config": field.cfg.to_dict()}
+    return field, info
+
+
+def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, settings,
+              progress: bool) -> tuple[DiscreteField, int, float, float]:
+    """Steps 1–4 of the module's docstring on (checked, normalised, maybe twisted) demos: the field, the L-BFGS
+    iterations, the kept shape's loss and the reproductions' mean squared error."""
+    cfg = replace(cfg)                     # this fit's own: k is set below
+    dim = cfg.dim
     rng = np.random.default_rng(settings.seed)
     vel = [np.gradient(a, b, axis=0) for a, b in zip(zs, ts)]
     X, Y = np.concatenate(zs), np.concatenate(vel)
@@ -607,12 +681,7 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
     if cfg.polish:
         field = _polish(field, zs, ts, PtP, PtY, best[3], len(Xa), rng)
         err = _reproduction_error(field, zs, ts)
-    gV = field.lyapunov_grad(X)
-    info = {"iterations": nit, "loss": best[2], "reproduction_rms": math.sqrt(err), "seconds": time.monotonic() - t0, "cpu_seconds": time.process_time() - c0,
-            "violations": float(np.mean((gV * Y).sum(1) > 0)),
-            "vrmse_normalised": float(np.sqrt(((field.velocity(X) - Y) ** 2).sum(1).mean())),
-            "settings": settings.to_dict(), "config": cfg.to_dict()}
-    return field, info
+    return field, nit, best[2], err
 
 
 __all__ = ["DiscreteConfig", "DiscreteField", "fit_discrete"]
