@@ -24,7 +24,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from collect.mcap_io import RecordingError
 from sim.errors import first_line
 from sim.faces.camera import CameraError
-from sim.process import SignalStop, stop_on_signals
+from sim.process import SignalStop, add_cpu_arguments, stop_on_signals
 
 EXIT_USAGE = 2
 INTERRUPTED = 130
@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.faces.foxglove import add_foxglove_argument
     add_foxglove_argument(t)
     add_camera_argument(t)
+    add_cpu_arguments(t)              # the robot started here ticks in this process
     add_zenoh_arguments(t)
 
     i = sub.add_parser("info", help="episodes, durations, rates, gaps, topics and run metadata of a recording")
@@ -137,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument("--attach", action="store_true", help="replay on a robot already running (sim run)")
     rp2.add_argument("-o", "--out", type=Path, default=None, help="also record the replay to this .mcap")
     rp2.add_argument("--robot", default=None, help="key prefix (default: the recording's robot)")
+    add_cpu_arguments(rp2)
     add_zenoh_arguments(rp2)
     return p
 
@@ -227,10 +229,12 @@ def _teleop(args: argparse.Namespace, stop: threading.Event) -> int:
 
     from collect.teleop import teleop
     from sim.bus.transport import TransportError, options_from_args
+    from sim.process import cpu_wake_latency, pin_to_cpus
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     _check_cameras(args.camera)
-    with _transport_errors(TransportError):
+    pin_to_cpus(args.cpus)                 # a bad list: ValueError, one line (_run)
+    with cpu_wake_latency(args.cpu_latency), _transport_errors(TransportError):   # refused: OSError, one line
         summary = teleop(args.out, task=args.task, gui=args.gui, pushes=args.pushes, teach=args.teach,
                          attach=args.attach, foxglove=args.foxglove, rate=args.rate, seed=args.seed,
                          robot=args.robot, zenoh_options=options_from_args(args), cameras=args.camera,
@@ -294,9 +298,11 @@ def _replay(args: argparse.Namespace) -> int:
 
     from collect.replay import replay
     from sim.bus.transport import TransportError, options_from_args
+    from sim.process import cpu_wake_latency, pin_to_cpus
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    with _sigterm_interrupts(), _transport_errors(TransportError):
+    pin_to_cpus(args.cpus)
+    with _sigterm_interrupts(), cpu_wake_latency(args.cpu_latency), _transport_errors(TransportError):
         summary = replay(args.file, args.episode, args.speed, attach=args.attach, record=args.out,
                          zenoh_options=options_from_args(args), robot=args.robot)
     print(summary.describe())

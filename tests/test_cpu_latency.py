@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import uuid
 
 import pytest
 
@@ -52,7 +53,8 @@ def test_a_device_that_cannot_take_the_request_is_one_line_naming_it(tmp_path):
     assert str(e.value) == f"--cpu-latency 0: cannot request it on {missing}: No such file or directory"
 
 
-@pytest.mark.parametrize("argv", [["serve.cli", "router"], ["sim.cli", "run", "--duration", "0.1"]])
+@pytest.mark.parametrize("argv", [["serve.cli", "router"], ["sim.cli", "run", "--duration", "0.1"],
+                                  ["collect.cli", "teleop"], ["collect.cli", "replay", "run.mcap"]])
 @pytest.mark.parametrize("bad", ["-1", "x", "2000000001", "0.5"])
 def test_a_bad_latency_is_one_line_naming_it(argv, bad):
     r = subprocess.run([sys.executable, "-m", *argv, "--cpu-latency", bad], capture_output=True, text=True, timeout=60)
@@ -60,3 +62,29 @@ def test_a_bad_latency_is_one_line_naming_it(argv, bad):
     assert (f"argument --cpu-latency: expected whole microseconds from 0 to 2000000000, got {bad!r}"
             in r.stderr.strip().splitlines()[-1]), r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_person_teleoperating_keeps_the_robot_on_its_core_and_the_cpus_awake(tmp_path):
+    """``collect teleop`` starts its robot in its own process: with ``--cpus 0 --cpu-latency 0`` (typed in a terminal,
+    tmux here) every thread of it runs on CPU 0 and the request is held until the person quits with Esc."""
+    from test_teleop_keyboard import Tmux, _need
+
+    _need("tmux", "tmux")
+    before = held_cpu_latency()
+    out = tmp_path / "pinned.mcap"
+    term = Tmux(f"{sys.executable} -m collect.cli teleop -o {out} --robot pin{uuid.uuid4().hex[:6]} --cpus 0 "
+                f"--cpu-latency 0 --listen tcp/127.0.0.1:{free_port()}")
+    try:
+        term.wait_for(r"done 0 discarded 0", timeout=90)
+        assert held_cpu_latency() == 0
+        found = subprocess.run(["pgrep", "-f", f"collect.cli teleop -o {out}"], capture_output=True, text=True,
+                               check=True).stdout.split()
+        (pid,) = [p for p in found if open(f"/proc/{p}/cmdline").read().split("\0")[0] == sys.executable]   # not tmux's shell
+        tasks = os.listdir(f"/proc/{pid}/task")
+        assert len(tasks) > 3                       # the tick, the terminal, zenoh's runtime
+        assert {t: os.sched_getaffinity(int(t)) for t in tasks} == {t: {0} for t in tasks}
+        term.keys("Escape")
+        term.wait_for(r"EXIT=0", timeout=60)
+    finally:
+        term.kill()
+    assert held_cpu_latency() == before
