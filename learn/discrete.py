@@ -41,8 +41,8 @@ Fitting (``fit_discrete``), all closed form or full-batch quasi-Newton:
    ``aug`` whose target velocity steers back with gain ``pull`` (a tube that contracts onto the demos);
 2. a by L-BFGS (analytic gradient) on ``mean max(cos(∇V, v) + m, 0)² + λ|a|²``: the level sets of V
    are cut across by the demonstrated velocities v with a margin m, so the projection rarely acts;
-   one a per frequency scale of Ω;
-3. of the (λ, Ω scale) candidates, the one whose RK4 reproductions from the demos' starts stay
+   one a per frequency scale of Ω and margin m;
+3. of the (λ, Ω scale, m) candidates, the one whose RK4 reproductions from the demos' starts stay
    closest to the demos (mean squared position error) is kept;
 4. its W is polished by a few Gauss-Newton steps on the reproductions' position error (the
    sensitivities ∂x̂/∂W carried through the rollout by the linearised step) plus the ridge objective
@@ -90,7 +90,7 @@ class DiscreteConfig:
     R: float = 2.0                # saturation radius of the far field
     g_features: int = 32          # cosine units of G
     g_bandwidths: tuple[float, ...] = (2.0, 3.0)   # std of their frequencies Ω: one candidate V each
-    g_margin: float = 0.5         # m: wanted cos(∇V, v) ≤ −m on the demos
+    g_margins: tuple[float, ...] = (0.5, 0.2)   # m: wanted cos(∇V, v) ≤ −m on the demos; one candidate V each
     g_ridge: float = 1e-4
     g_iterations: int = 200       # L-BFGS iterations for G
     delta: float = 0.1            # δ in V = (G + δ) r²
@@ -112,7 +112,7 @@ class DiscreteConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("g_bandwidths", "centres", "sigmas", "ridges", "twist_axis"):
+        for k in ("g_bandwidths", "g_margins", "centres", "sigmas", "ridges", "twist_axis"):
             d[k] = list(d[k])
         if math.isinf(d["offset_width"]):
             d["offset_width"] = None            # JSON has no infinity
@@ -122,14 +122,16 @@ class DiscreteConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DiscreteConfig":
+        d = dict(d)
+        if "g_margin" in d and "g_margins" not in d:    # model files written before the margin had candidates
+            d["g_margins"] = [d.pop("g_margin")]
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"discrete model config: unknown keys {sorted(unknown)}")
-        d = dict(d)
         if d.get("offset_width", None) is None:     # absent (older model files) or written as None: everywhere
             d["offset_width"] = math.inf
-        for k, typ in (("g_bandwidths", float), ("centres", int), ("sigmas", float), ("ridges", float),
-                       ("twist_axis", float)):
+        for k, typ in (("g_bandwidths", float), ("g_margins", float), ("centres", int), ("sigmas", float),
+                       ("ridges", float), ("twist_axis", float)):
             if k in d:
                 d[k] = tuple(typ(x) for x in d[k])
         return cls(**d)
@@ -416,7 +418,7 @@ def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray
     return PtP, PtY
 
 
-def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, b: np.ndarray,
+def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, b: np.ndarray, margin: float,
                max_iter: int, progress: bool) -> tuple[np.ndarray, int, float]:
     """L-BFGS on mean max(cos(∇V, v) + m, 0)² + λ|a|² over a (analytic gradient)."""
     from scipy.optimize import minimize
@@ -439,7 +441,7 @@ def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, 
         g = 2 * (G + c.delta)[:, None] * X + (r * sg)[:, None] * Mc
         gn = np.linalg.norm(g, axis=1) + 1e-300
         cos = (g * vhat).sum(1) / gn
-        h = np.maximum(cos + c.g_margin, 0.0)
+        h = np.maximum(cos + margin, 0.0)
         e = (2.0 / n) * h[:, None] * (vhat - cos[:, None] * g / gn[:, None]) / gn[:, None]   # dL/d∇V
         Pe = e - (e * u).sum(1)[:, None] * u
         grad = (chi.T @ ((e * X).sum(1) * 2 * sg + (e * Mc).sum(1) * r * sg * (1 - sg))
@@ -660,15 +662,16 @@ def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, s
     Xa, Ya = _pull_back_samples(X, Y, cfg, rng)
     with ThreadPoolExecutor(1, thread_name_prefix="lfd-ridge") as pool:
         normal = pool.submit(_ridge_normal_equations, field, Xa, Ya)
-        # 2. the Lyapunov shape, one per bandwidth
+        # 2. the Lyapunov shape, one per (bandwidth, margin)
         stride = max(1, len(X) // 2000)
-        shapes = [_fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, min(cfg.g_iterations, settings.iterations),
-                             progress) for bw in cfg.g_bandwidths]
+        pairs = [(bw, m) for bw in cfg.g_bandwidths for m in cfg.g_margins]
+        shapes = [_fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, m, min(cfg.g_iterations, settings.iterations),
+                             progress) for bw, m in pairs]
         PtP, PtY = normal.result()
     Ws = [np.linalg.solve(PtP + lam * len(Xa) * np.eye(D), PtY) for lam in cfg.ridges]
-    # 3. of all (λ, bandwidth) pairs the one whose RK4 reproductions from the demos' starts track them best
+    # 3. of all (λ, bandwidth, margin) triples the one whose RK4 reproductions from the demos' starts track them best
     best, nit = (math.inf, None, math.nan, None), 0
-    for bw, (a, it, loss) in zip(cfg.g_bandwidths, shapes):
+    for (bw, _), (a, it, loss) in zip(pairs, shapes):
         nit += it
         for W, lam in zip(Ws, cfg.ridges):
             candidate = DiscreteField(cfg, {"C": C, "S": S, "W": W, "Om": Om0 * bw, "b": b, "a": a})

@@ -218,3 +218,13 @@ def test_the_offset_is_local_to_the_target_and_older_model_files_keep_it_everywh
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="offset_width must be > 0"):
             DiscreteField.from_arrays({**field.config, "offset_width": bad}, field.arrays)
+
+
+def test_a_config_written_with_one_margin_reads_as_that_candidate():
+    """Model files written before the Lyapunov shape had margin candidates carry ``g_margin``; they load unchanged."""
+    field = _random_field(2, 11)
+    old = {k: v for k, v in field.config.items() if k != "g_margins"} | {"g_margin": 0.5}
+    again = DiscreteField.from_arrays(old, field.arrays)
+    assert again.cfg.g_margins == (0.5,)
+    z = _points(2, 200, 12)
+    np.testing.assert_array_equal(again.velocity(z), field.velocity(z))
