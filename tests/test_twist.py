@@ -136,23 +136,27 @@ def test_ray_revisits_tell_a_hook_from_a_reach():
     assert ray_revisits([tw3.forward(flat)]) < ray_revisits([flat])
 
 
-def test_a_fit_twists_a_hook_and_follows_it_better_than_the_star_field():
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_fit_twists_a_hook_and_follows_it_better_than_the_star_field(dim):
     zs = [_hook(turn=a) * s for a, s in ((0.0, 1.0), (0.05, 0.95), (-0.05, 1.02))]
+    if dim == 3:      # the hook turned into a plane of 3-D space, slightly off it (an arm's reach is never flat)
+        R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+        zs = [np.c_[z, 0.01 * np.sin(np.linspace(0.0, 3.0, len(z)))] @ R for z in zs]
     ts = [np.linspace(0.0, 3.0, len(z)) for z in zs]
     field, info = fit_discrete(zs, ts, TrainSettings(seed=0), progress=False)
     tried = info["twist"]
     assert tried["tried"][0] == 0.0 and len(tried["tried"]) == 2
     assert field.cfg.twist == tried["kept"] != 0.0
     assert tried["reproduction_rms"][1] < tried["reproduction_rms"][0]
-    z = _points(2, 5000, 6)
+    z = _points(dim, 5000, 6)
     assert np.all(np.einsum("ij,ij->i", field.lyapunov_grad(z), field.velocity(z)) < 0)
     # learn check (full and fast) passes it, asking ∇V′·z′ > 0 of the twisted coordinates: z's own rays would fail
     speed = max(float(np.linalg.norm(np.gradient(z, t, axis=0), axis=1).max()) for z, t in zip(zs, ts))
-    motion = LearnedMotion(kind="discrete", field=field, target_task=np.zeros(2), scale=1.0, frame=None,
+    motion = LearnedMotion(kind="discrete", field=field, target_task=np.zeros(dim), scale=1.0, frame=None,
                            metadata={"data": {"speed_max": speed}})
     for fast in (False, True):
         report = check(motion, fast=fast)
         assert report.ok, report.table()
         assert "gradV . x' (twisted) > 0" in report.table()
-    box = _points(2, 20000, 7)
+    box = _points(dim, 20000, 7)
     assert np.any(np.einsum("ij,ij->i", field.lyapunov_grad(box), box) <= 0)
