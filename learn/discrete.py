@@ -201,9 +201,9 @@ class DiscreteField:
         self._star_point = self.velocity_point_numpy
         if self.compiled:
             self._star_point = PointQuery(d, D, F, self._P.tobytes(), self._Wsum.tobytes(), self._Q.tobytes(),
-                                     np.asarray(self._ft0).tobytes(),
-                                     (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R,
-                                      self._offset_rate))
+                                          np.asarray(self._ft0).tobytes(),
+                                          (c.k, c.delta, c.tau, c.gamma, c.kappa, c.rho, c.eta, c.n0, c.R,
+                                           self._offset_rate))
         # the twist (learn.twist): every formula above is of the twisted coordinates z′ = Φ(z); the Field
         # protocol's methods below answer in z. A bad rate or axis in a model file raises ValueError here.
         self.twist = None if c.twist == 0.0 else Twist(c.twist, d, c.twist_axis)
@@ -606,8 +606,8 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
 
     ``settings`` (a ``learn.train.TrainSettings``) gives the seed; ``settings.iterations`` caps the
     L-BFGS iterations of the Lyapunov shape. Demos that a star-shaped V cannot follow (they meet a ray of the
-    target again further out: ``learn.twist.candidate_twists``) are fitted a second time in twisted coordinates,
-    and of the two fields the one whose reproductions track the demos better is kept.
+    target again further out: ``learn.twist.candidate_twists``) are fitted a second time in twisted coordinates;
+    the twisted field is kept if its reproductions track the demos clearly better (:data:`TWIST_GAIN`).
     """
     t0, c0 = time.monotonic(), time.process_time()
     zs, ts = _checked_demos(z, t)
