@@ -60,7 +60,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from operator import mul
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -419,11 +419,9 @@ def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray
 
 
 def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, b: np.ndarray, margin: float,
-               max_iter: int, progress: bool) -> tuple[np.ndarray, int, float]:
+               max_iter: int) -> tuple[np.ndarray, int, float]:
     """L-BFGS on mean max(cos(∇V, v) + m, 0)² + λ|a|² over a (analytic gradient)."""
     from scipy.optimize import minimize
-
-    from learn.progress import Progress
 
     rr = (X * X).sum(1)
     r = np.sqrt(rr)
@@ -448,9 +446,8 @@ def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, 
                 + (chid * (Pe @ Om.T)).T @ (r * sg) + 2 * c.g_ridge * a)
         return float((h * h).mean() + c.g_ridge * a @ a), grad
 
-    with Progress(max_iter, "fit discrete (V)", enabled=progress) as bar:
-        res = minimize(objective, np.zeros(len(Om)), jac=True, method="L-BFGS-B",
-                       options={"maxiter": max_iter, "ftol": 1e-12, "gtol": 1e-9}, callback=lambda _: bar.update(1))
+    res = minimize(objective, np.zeros(len(Om)), jac=True, method="L-BFGS-B",
+                   options={"maxiter": max_iter, "ftol": 1e-12, "gtol": 1e-9})
     return res.x, int(res.nit), float(res.fun)
 
 
@@ -545,7 +542,8 @@ def _rollout_sensitivity(field: DiscreteField, starts: np.ndarray, h: np.ndarray
 
 
 def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], PtP: np.ndarray, PtY: np.ndarray,
-            lam: float, n_fit: int, rng: np.random.Generator) -> DiscreteField:
+            lam: float, n_fit: int, rng: np.random.Generator,
+            stepped: Callable[[], None] = lambda: None) -> DiscreteField:
     """Gauss-Newton steps on vec(W) for  Σ|x̂_k − x_k|²/K + α (|PW − Y|² + λN|W|²)/N  (N = n_fit):
     RK4 reproductions x̂ from the demos' starts (and from jittered copies of them) compared with
     every polish_stride-th demo sample, plus step 1's ridge objective. A step is kept only if that
@@ -597,6 +595,7 @@ def _polish(field: DiscreteField, zs: list[np.ndarray], ts: list[np.ndarray], Pt
                     break
             else:
                 break
+            stepped()
     return field
 
 
@@ -613,9 +612,10 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
     zs, ts = _checked_demos(z, t)
     dim = zs[0].shape[1]
     cfg = DiscreteConfig(**{**asdict(config or DiscreteConfig()), "dim": dim, "twist": 0.0, "twist_axis": ()})
-    fits = [_fit_star(zs, ts, cfg, settings, progress)]            # (field, iterations, loss, error)
+    fits = [_fit_star(zs, ts, cfg, settings, progress, "fit discrete")]      # (field, iterations, loss, error)
     for tw in candidate_twists(zs):
-        star, nit, loss, _ = _fit_star([tw.forward(z) for z in zs], ts, cfg, settings, progress)
+        star, nit, loss, _ = _fit_star([tw.forward(z) for z in zs], ts, cfg, settings, progress,
+                                       f"fit discrete, twisted (c = {tw.c:g})")
         twisted = DiscreteField(replace(star.cfg, twist=tw.c, twist_axis=tw.axis), star.arrays)
         fits.append((twisted, nit, loss, _reproduction_error(twisted, zs, ts)))   # in z, as the first's
     # a twist shears the demos and gives up V's growth along z's rays: it is kept for a clear gain only
@@ -636,9 +636,12 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
 
 
 def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, settings,
-              progress: bool) -> tuple[DiscreteField, int, float, float]:
+              progress: bool, label: str) -> tuple[DiscreteField, int, float, float]:
     """Steps 1–4 of the module's docstring on (checked, normalised, maybe twisted) demos: the field, the L-BFGS
-    iterations, the kept shape's loss and the reproductions' mean squared error."""
+    iterations, the kept shape's loss and the reproductions' mean squared error. One progress bar (``label``):
+    a step per candidate V, one for the choice, one per polish step."""
+    from learn.progress import Progress
+
     cfg = replace(cfg)                     # this fit's own: k is set below
     dim = cfg.dim
     rng = np.random.default_rng(settings.seed)
@@ -657,34 +660,42 @@ def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, s
     b = rng.uniform(0.0, 2 * np.pi, cfg.g_features)
     field = DiscreteField(cfg, {"C": C, "S": S, "W": np.zeros((D, dim)), "Om": Om0, "b": b, "a": np.zeros(len(Om0))})
 
-    # 1. the proposal's output layer, closed form: one solution per ridge λ. Its normal equations are summed
-    #    on a worker thread (big numpy products, the GIL released) while step 2 runs here.
-    Xa, Ya = _pull_back_samples(X, Y, cfg, rng)
-    with ThreadPoolExecutor(1, thread_name_prefix="lfd-ridge") as pool:
-        normal = pool.submit(_ridge_normal_equations, field, Xa, Ya)
-        # 2. the Lyapunov shape, one per (bandwidth, margin)
-        stride = max(1, len(X) // 2000)
-        pairs = [(bw, m) for bw in cfg.g_bandwidths for m in cfg.g_margins]
-        shapes = [_fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, m, min(cfg.g_iterations, settings.iterations),
-                             progress) for bw, m in pairs]
-        PtP, PtY = normal.result()
-    Ws = [np.linalg.solve(PtP + lam * len(Xa) * np.eye(D), PtY) for lam in cfg.ridges]
-    # 3. of all (λ, bandwidth, margin) triples the one whose RK4 reproductions from the demos' starts track them best
-    best, nit = (math.inf, None, math.nan, None), 0
-    for (bw, _), (a, it, loss) in zip(pairs, shapes):
-        nit += it
-        for W, lam in zip(Ws, cfg.ridges):
-            candidate = DiscreteField(cfg, {"C": C, "S": S, "W": W, "Om": Om0 * bw, "b": b, "a": a})
-            err = _reproduction_error(candidate, zs, ts)
-            if err < best[0] or best[1] is None:
-                best = (err, candidate, loss, lam)
-    field = best[1]
-    # 4. the kept candidate's W polished on its reproductions (and on starts beside the demos')
-    err = best[0]
-    if cfg.polish:
-        field = _polish(field, zs, ts, PtP, PtY, best[3], len(Xa), rng)
-        err = _reproduction_error(field, zs, ts)
-    return field, nit, best[2], err
+    steps = len(cfg.g_bandwidths) * len(cfg.g_margins) + 1 + cfg.polish
+    with Progress(steps, label, enabled=progress) as bar:
+        # 1. the proposal's output layer, closed form: one solution per ridge λ. Its normal equations are summed
+        #    on a worker thread (big numpy products, the GIL released) while step 2 runs here.
+        Xa, Ya = _pull_back_samples(X, Y, cfg, rng)
+        with ThreadPoolExecutor(1, thread_name_prefix="lfd-ridge") as pool:
+            normal = pool.submit(_ridge_normal_equations, field, Xa, Ya)
+            # 2. the Lyapunov shape, one per (bandwidth, margin)
+            stride = max(1, len(X) // 2000)
+            pairs = [(bw, m) for bw in cfg.g_bandwidths for m in cfg.g_margins]
+            shapes = []
+            for bw, m in pairs:
+                shapes.append(_fit_shape(X[::stride], Y[::stride], cfg, Om0 * bw, b, m,
+                                         min(cfg.g_iterations, settings.iterations)))
+                bar.update(1, postfix=f"V at bandwidth {bw:g}, margin {m:g}")
+            PtP, PtY = normal.result()
+        Ws = [np.linalg.solve(PtP + lam * len(Xa) * np.eye(D), PtY) for lam in cfg.ridges]
+        # 3. of all (λ, bandwidth, margin) triples, the one whose RK4 reproductions from the demos' starts track
+        #    them best
+        best, nit = (math.inf, None, math.nan, None), 0
+        for (bw, _), (a, it, loss) in zip(pairs, shapes):
+            nit += it
+            for W, lam in zip(Ws, cfg.ridges):
+                candidate = DiscreteField(cfg, {"C": C, "S": S, "W": W, "Om": Om0 * bw, "b": b, "a": a})
+                err = _reproduction_error(candidate, zs, ts)
+                if err < best[0] or best[1] is None:
+                    best = (err, candidate, loss, lam)
+        field = best[1]
+        bar.update(1, postfix="polish")
+        # 4. the kept candidate's W polished on its reproductions (and on starts beside the demos')
+        err = best[0]
+        if cfg.polish:
+            field = _polish(field, zs, ts, PtP, PtY, best[3], len(Xa), rng, stepped=lambda: bar.update(1))
+            err = _reproduction_error(field, zs, ts)
+        bar.update(steps)                  # a polish that stopped early (no step improved) is done too
+        return field, nit, best[2], err
 
 
 __all__ = ["DiscreteConfig", "DiscreteField", "fit_discrete"]
