@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
+from pathlib import Path
 
 
 def read_until(p: subprocess.Popen, text: str) -> str:
@@ -15,3 +17,15 @@ def read_until(p: subprocess.Popen, text: str) -> str:
         said += line
         if text in line:
             return said
+
+
+def thread_cpus(pid: int) -> set[str]:
+    """Cpus_allowed_list of every thread of ``pid`` (a thread that ends meanwhile is skipped)."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+        except OSError:                        # a thread that ended meanwhile
+            continue
+        out.update(line.split()[1] for line in status.splitlines() if line.startswith("Cpus_allowed_list"))
+    return out

@@ -11,7 +11,7 @@ import uuid
 
 import pytest
 
-from processes import read_until
+from processes import read_until, thread_cpus
 from sim.bus.transport import free_port
 from sim.process import CPU_LATENCY_DEVICE, cpu_wake_latency, held_cpu_latency
 
@@ -79,10 +79,10 @@ def test_a_person_teleoperating_keeps_the_robot_on_its_core_and_the_cpus_awake(t
         assert held_cpu_latency() == 0
         found = subprocess.run(["pgrep", "-f", f"collect.cli teleop -o {out}"], capture_output=True, text=True,
                                check=True).stdout.split()
-        (pid,) = [p for p in found if open(f"/proc/{p}/cmdline").read().split("\0")[0] == sys.executable]   # not tmux's shell
-        tasks = os.listdir(f"/proc/{pid}/task")
-        assert len(tasks) > 3                       # the tick, the terminal, zenoh's runtime
-        assert {t: os.sched_getaffinity(int(t)) for t in tasks} == {t: {0} for t in tasks}
+        (pid,) = [p for p in found                  # the teleop process, not tmux's shell
+                  if open(f"/proc/{p}/cmdline").read().split("\0")[0] == sys.executable]
+        assert len(os.listdir(f"/proc/{pid}/task")) > 3      # the tick, the terminal, zenoh's runtime
+        assert thread_cpus(int(pid)) == {"0"}
         term.keys("Escape")
         term.wait_for(r"EXIT=0", timeout=60)
     finally:

@@ -9,11 +9,10 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from processes import read_until
+from processes import read_until, thread_cpus
 from serve.bench import DEFAULTS, Placement, placement
 from sim.bus.transport import free_port
 from sim.process import parse_cpu_list
@@ -21,18 +20,6 @@ from sim.process import parse_cpu_list
 CPUS = sorted(os.sched_getaffinity(0))
 assert len(CPUS) >= 2, "the pinning tests need a machine with two CPUs (the one the loop is measured on)"
 LAST = str(CPUS[-1])
-
-
-def _thread_cpus(pid: int) -> set[str]:
-    """Cpus_allowed_list of every thread of ``pid``."""
-    out = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
-        except OSError:                        # a thread that ended meanwhile
-            continue
-        out.update(line.split()[1] for line in status.splitlines() if line.startswith("Cpus_allowed_list"))
-    return out
 
 
 def test_cpu_lists_read_as_taskset_writes_them():
@@ -53,7 +40,7 @@ def test_a_router_runs_every_thread_on_its_cpus_zenohs_included():
     try:
         read_until(p, "up, listening")
         assert len(os.listdir(f"/proc/{p.pid}/task")) > 2          # zenoh's runtime threads are there
-        assert _thread_cpus(p.pid) == {LAST}
+        assert thread_cpus(p.pid) == {LAST}
     finally:
         p.send_signal(signal.SIGINT)
         p.wait(timeout=20)
@@ -65,7 +52,7 @@ def test_the_robot_ticks_on_its_cpu_and_says_so():
     err = read_until(p, f"running on CPU {LAST}")
     seen: set[str] = set()
     for _ in range(5):                         # while it starts zenoh, the world and the tick
-        seen |= _thread_cpus(p.pid)
+        seen |= thread_cpus(p.pid)
         time.sleep(0.2)
     err += p.communicate(timeout=30)[1]
     assert p.returncode == 0, err
@@ -108,7 +95,7 @@ def test_a_pinned_sim_view_gives_way_on_its_own_cpus_only():
     try:
         read_until(p, "Foxglove live view on ws:")
         threads = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
-        assert len(threads) > 3 and _thread_cpus(p.pid) == {LAST}
+        assert len(threads) > 3 and thread_cpus(p.pid) == {LAST}
         assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
     finally:
         p.send_signal(signal.SIGINT)
