@@ -620,10 +620,7 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
         fits.append((twisted, nit, loss, _reproduction_error(twisted, zs, ts)))   # in z, as the first's
     # a twist shears the demos and gives up V's growth along z's rays: it is kept for a clear gain only
     field, _, loss, err = min(fits, key=lambda f: f[3] / (1.0 if f[0].twist is None else TWIST_GAIN ** 2))
-    X = np.concatenate(zs)
-    Y = np.concatenate([np.gradient(a, b, axis=0) for a, b in zip(zs, ts)])
-    keep = np.any(X != 0, axis=1)
-    X, Y = X[keep], Y[keep]
+    X, Y = _velocity_samples(zs, ts)
     gV = field.lyapunov_grad(X)
     info = {"iterations": sum(f[1] for f in fits), "loss": loss, "reproduction_rms": math.sqrt(err),
             "seconds": time.monotonic() - t0, "cpu_seconds": time.process_time() - c0,
@@ -633,6 +630,15 @@ def fit_discrete(z: list[np.ndarray], t: list[np.ndarray], settings, progress: b
                       "kept": field.cfg.twist},
             "settings": settings.to_dict(), "config": field.cfg.to_dict()}
     return field, info
+
+
+def _velocity_samples(zs: list[np.ndarray], ts: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The demos' positions X and velocities Y (finite differences), stacked, without the samples at the target
+    (there ż = 0 by construction: nothing to learn)."""
+    X = np.concatenate(zs)
+    Y = np.concatenate([np.gradient(a, b, axis=0) for a, b in zip(zs, ts)])
+    keep = np.any(X != 0, axis=1)
+    return X[keep], Y[keep]
 
 
 def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, settings,
@@ -645,10 +651,7 @@ def _fit_star(zs: list[np.ndarray], ts: list[np.ndarray], cfg: DiscreteConfig, s
     cfg = replace(cfg)                     # this fit's own: k is set below
     dim = cfg.dim
     rng = np.random.default_rng(settings.seed)
-    vel = [np.gradient(a, b, axis=0) for a, b in zip(zs, ts)]
-    X, Y = np.concatenate(zs), np.concatenate(vel)
-    keep = np.any(X != 0, axis=1)          # at the target ż = 0 by construction: nothing to learn there
-    X, Y = X[keep], Y[keep]
+    X, Y = _velocity_samples(zs, ts)
     if len(X) < 2:
         raise ValueError("fit_discrete: the demonstrations do not move")
     k = max(-float((X * Y).sum()) / float((X * X).sum()), cfg.k_min)
