@@ -2,6 +2,8 @@
 twisted field keeps V̇ < 0 and its one-point path, its model file round-trips and a tampered twist is refused, and
 a real fit twists the demos that come round to the target from behind (and no others)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from learn.motion import LearnedMotion
 from learn.store import load_model, save_model
 from learn.train import TrainSettings
 from learn.twist import REVISIT_RATIO, Twist, candidate_twists, generator, plane_normal, ray_revisits
+from test_discrete import _random_field
 
 AXIS = tuple(np.array([1.0, 2.0, 2.0]) / 3.0)
 
@@ -61,12 +64,9 @@ def test_a_twist_exists_in_2d_and_3d_only_and_wants_a_unit_axis_and_a_bounded_ra
 
 
 def _random_twisted(dim: int, seed: int, c: float) -> DiscreteField:
-    rng = np.random.default_rng(seed)
-    D, Dg = 40, 16
-    cfg = DiscreteConfig(dim=dim, k=0.3, twist=c, twist_axis=AXIS if dim == 3 else ())
-    return DiscreteField(cfg, {"C": rng.normal(size=(D, dim)), "S": rng.uniform(0.05, 0.5, D),
-                               "W": 10 * rng.normal(size=(D, dim)), "Om": 3 * rng.normal(size=(Dg, dim)),
-                               "b": rng.uniform(0, 2 * np.pi, Dg), "a": 4 * rng.normal(size=Dg)})
+    """test_discrete's deliberately wild random field, written in twisted coordinates."""
+    base = _random_field(dim, seed, scale=2.0)
+    return DiscreteField(replace(base.cfg, twist=c, twist_axis=AXIS if dim == 3 else ()), base.arrays)
 
 
 @pytest.mark.parametrize("dim,seed", [(2, 3), (3, 4)])
