@@ -172,7 +172,8 @@ def run(out_dir: str | Path = "bench/results", settings: Settings = Settings()) 
             [b["late_share"] - a["late_share"] for a, b in zip(by_view[NONE], by_view[v])]))
     summary["hand_over_us"] = hand_over_us()
     channels = {v: _channel_medians(by_view[v]) for v in (IN_ROBOT, OWN_PROCESS)}
-    result = {"settings": vars(settings), "placement": dataclasses.asdict(where), "summary": summary, "channels": channels, "parts": parts,
+    result = {"settings": vars(settings), "placement": dataclasses.asdict(where), "summary": summary,
+              "channels": channels, "parts": parts,
               "load_avg": list(_loadavg()), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     (out_dir / "foxglove.json").write_text(json.dumps(result, indent=1))
     (out_dir / "foxglove.md").write_text(markdown(result))
