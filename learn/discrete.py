@@ -64,6 +64,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from learn import lbfgs
 from learn.twist import Twist, candidate_twists
 
 try:
@@ -421,8 +422,6 @@ def _ridge_normal_equations(field: DiscreteField, Xa: np.ndarray, Ya: np.ndarray
 def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, b: np.ndarray, margin: float,
                max_iter: int) -> tuple[np.ndarray, int, float]:
     """L-BFGS on mean max(cos(∇V, v) + m, 0)² + λ|a|² over a (analytic gradient)."""
-    from scipy.optimize import minimize
-
     rr = (X * X).sum(1)
     r = np.sqrt(rr)
     u = X / r[:, None]
@@ -446,9 +445,8 @@ def _fit_shape(X: np.ndarray, Y: np.ndarray, c: DiscreteConfig, Om: np.ndarray, 
                 + (chid * (Pe @ Om.T)).T @ (r * sg) + 2 * c.g_ridge * a)
         return float((h * h).mean() + c.g_ridge * a @ a), grad
 
-    res = minimize(objective, np.zeros(len(Om)), jac=True, method="L-BFGS-B",
-                   options={"maxiter": max_iter, "ftol": 1e-12, "gtol": 1e-9})
-    return res.x, int(res.nit), float(res.fun)
+    res = lbfgs.minimize(objective, np.zeros(len(Om)), max_iter=max_iter, ftol=1e-12, gtol=1e-9)
+    return res.x, res.nit, res.fun
 
 
 def _every(ts: list[np.ndarray], stride: int) -> list[np.ndarray]:
