@@ -45,12 +45,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    """The errors that are a user's mistake: one line, exit 2. Read when an exception arrives: a recording's
+    error can only come from ``collect.mcap_io`` once it is loaded, so it is not imported for this (0.06 s)."""
     errors: list[type[BaseException]] = [DemoError, ModelFileError, UsageError, OSError]
-    try:
-        from collect.mcap_io import RecordingError
-        errors.append(RecordingError)
-    except ImportError:
-        pass
+    mcap_io = sys.modules.get("collect.mcap_io")
+    if mcap_io is not None:
+        errors.append(mcap_io.RecordingError)
     return tuple(errors)
 
 
@@ -283,11 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    errors = _user_errors()
     try:
         args = build_parser().parse_args(argv)
         return args.run(args)
-    except errors as e:
+    except _user_errors() as e:
         msg = first_line(e)
         if isinstance(e, OSError) and e.filename and str(e.filename) not in msg:
             msg = f"{e.filename}: {e.strerror or msg}"
@@ -298,5 +297,23 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``learn`` command: :func:`main`, then out of the process without the interpreter's teardown.
+
+    Tearing down the ~900 modules a fit loads (numpy, matplotlib's in the figure's process aside) took
+    0.1–0.15 s after the table was printed, which the user waited for. Nothing is left for it to do by then:
+    the model file and the figure are written and closed, the figure's process and the worker threads are
+    joined. Python's exit handlers still run, and the output is flushed."""
+    import atexit
+
+    code = main()
+    try:
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
