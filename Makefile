@@ -56,6 +56,9 @@ $(STAMP): pyproject.toml setup.py learn/discrete_point.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "torch==2.13.0"
 	$(PY) -m pip install --quiet -e ".[test]"
+	@# our modules' bytecode now: where PYTHONDONTWRITEBYTECODE is set (many containers) each command would
+	@# compile them again (0.1 s of a 2 s `learn fit`)
+	$(PY) -m compileall -q sim collect learn serve bench >/dev/null
 	touch $(STAMP)
 
 # Foxglove Studio's own parser of the JSON schemas a channel advertises, as published on npm (only the
