@@ -14,7 +14,9 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
 from learn.demos import Demos
@@ -22,6 +24,37 @@ from learn.motion import LearnedMotion
 from learn.rollout import reproduce_all, task_velocity
 
 GRID = 60
+ARROW = 0.014       # arrowhead length, a share of the view's side
+
+
+def _arrowheads(ax: Axes, lines: LineCollection, length: float) -> None:
+    """One arrowhead halfway along each streamline (by arc length), coloured as the line is there.
+
+    ``lines`` is ``streamplot``'s collection of a speed-coloured field: each streamline's segments follow one
+    another in the flow's direction, so a streamline ends where a segment does not start at the last one's end.
+    Drawn as one collection of triangles: streamplot's own arrows, a FancyArrowPatch each whose ends are
+    shrunk by bisecting its path at every draw, took 0.2 s of the figure's 0.5 s."""
+    segs = np.asarray(lines.get_segments(), dtype=np.float64).reshape(-1, 2, 2)
+    if not len(segs):
+        return
+    step = segs[:, 1] - segs[:, 0]
+    seglen = np.hypot(step[:, 0], step[:, 1])
+    first = np.flatnonzero(np.r_[True, np.any(segs[1:, 0] != segs[:-1, 1], axis=1)])
+    cum = np.cumsum(seglen)
+    before = np.r_[0.0, cum][first]                         # arc length before each streamline
+    total = np.add.reduceat(seglen, first)
+    mid = np.minimum(np.searchsorted(cum, before + 0.5 * total), len(segs) - 1)
+    keep = seglen[mid] > 0
+    mid = mid[keep]
+    d = step[mid] / seglen[mid, None]
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    tip = segs[mid, 1]
+    base = tip - length * d
+    heads = np.stack([tip, base + 0.45 * length * normal, base - 0.45 * length * normal], axis=1)
+    colours = lines.get_array()
+    ax.add_collection(PolyCollection(heads, array=None if colours is None else np.asarray(colours)[mid],
+                                     cmap=lines.get_cmap(), norm=lines.norm, edgecolors="none",
+                                     zorder=lines.get_zorder()), autolim=False)
 
 
 def _view_box(motion: LearnedMotion, demos: Demos | None) -> tuple[np.ndarray, np.ndarray]:
@@ -66,8 +99,9 @@ class MotionFigure:
         self._fig = fig = Figure(figsize=(6.0, 5.2), dpi=90, facecolor="black")
         FigureCanvasAgg(fig)
         self._ax = ax = fig.add_subplot(1, 1, 1, facecolor="black")
-        ax.streamplot(gx, gy, U, W, color=np.log1p(speed / max(float(np.nanmax(speed)), 1e-300) * 20),
-                      cmap="cividis", density=1.1, linewidth=0.7, arrowsize=0.7)
+        stream = ax.streamplot(gx, gy, U, W, color=np.log1p(speed / max(float(np.nanmax(speed)), 1e-300) * 20),
+                               cmap="cividis", density=1.1, linewidth=0.7, num_arrows=0)
+        _arrowheads(ax, stream.lines, ARROW * float((hi - lo).max()))
         for i, x in enumerate(demos.x if demos is not None else []):
             ax.plot(x[:, 0], x[:, 1], ":", color="white", lw=1.6, label="demonstrations" if i == 0 else None)
 
