@@ -325,12 +325,15 @@ def run_fit_time(shapes: Sequence[str] | None = None, out_dir: str | Path = "ben
     shapes = list(shapes) if shapes else lasa_shapes()
     rows: dict[str, dict[str, float]] = {}
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    learn = str(Path(sys.executable).with_name("learn"))     # the console command of this environment
+    if not os.access(learn, os.X_OK):
+        raise RuntimeError(f"{learn}: no learn command beside this Python (pip install -e . makes it)")
     with tempfile.TemporaryDirectory() as tmp, Progress(len(shapes), "bench fit time", enabled=progress) as bar:
         for shape in shapes:
             model = Path(tmp) / f"{shape}.lfd"
             ru = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
-            proc = subprocess.Popen([sys.executable, "-m", "learn.cli", "fit", f"lasa:{shape}", "-o", str(model), "-q"],
+            proc = subprocess.Popen([learn, "fit", f"lasa:{shape}", "-o", str(model), "-q"],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
             to_file = math.nan
             while proc.poll() is None:        # the model file appears before the figure and the table

@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The ``learn`` command: :func:`main`, then out of the process without the interpreter's teardown.
+    """The ``learn`` console command: :func:`main`, then out of the process without the interpreter's teardown.
 
     Tearing down the ~900 modules a fit loads (numpy, matplotlib's in the figure's process aside) took
     0.1–0.15 s after the table was printed, which the user waited for. Nothing is left for it to do by then:
@@ -315,5 +315,5 @@ def entry() -> None:
         os._exit(code)
 
 
-if __name__ == "__main__":
-    entry()
+if __name__ == "__main__":      # python -m learn.cli: a normal exit, for profilers and debuggers that write at exit
+    sys.exit(main())

@@ -11,11 +11,11 @@ import pytest
 from learn import modelfile
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+LEARN = Path(sys.executable).with_name("learn")       # the console command a user types (learn.cli:entry)
 
 
 def learn(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "learn.cli", *args], capture_output=True, text=True,
-                          env=ENV, cwd=cwd, timeout=300)
+    return subprocess.run([str(LEARN), *args], capture_output=True, text=True, env=ENV, cwd=cwd, timeout=300)
 
 
 def assert_one_line_error(r: subprocess.CompletedProcess, *words: str) -> str:
@@ -39,9 +39,11 @@ def fitted(tmp_path_factory):
 
 
 def test_fit_prints_the_table_and_writes_model_and_figure(fitted):
+    """... and all of it reaches a pipe: the command leaves with os._exit, after flushing."""
     out, r = fitted
     for word in ("train s", "loss", "SEA", "Vrmse", "DTWD", "convergence"):
         assert word in r.stdout, word
+    assert r.stdout.endswith("wrote Line.lfd and Line.lfd.png\n")
     assert out.exists() and Path(str(out) + ".png").stat().st_size > 10_000
     meta, _ = modelfile.load(out)
     assert meta["training"]["seed"] == 2 and meta["source"] == "lasa:Line"
@@ -89,6 +91,13 @@ def test_bad_model_files_and_usage_give_one_line_errors(tmp_path, fitted):
     assert_one_line_error(learn("fit", "lasa:Line", "-o", str(tmp_path / "no" / "m.lfd")), "does not exist")
     assert_one_line_error(learn("bench", "lasa", "--shapes", "Nope"), "unknown LASA shape")
     assert_one_line_error(learn("frobnicate"), "invalid choice")
+
+
+def test_python_m_learn_cli_is_the_same_command(tmp_path):
+    """``python -m learn.cli`` (what profilers and debuggers run) exits normally with the same codes."""
+    r = subprocess.run([sys.executable, "-m", "learn.cli", "fit", "lasa:Angel"], capture_output=True, text=True,
+                       env=ENV, timeout=120)
+    assert_one_line_error(r, "unknown LASA shape")
 
 
 def test_preset_names_offered_by_the_cli_are_the_training_presets():
