@@ -9,8 +9,8 @@ applied by the two-loop recursion from H⁰ = (sᵀy / yᵀy) I. The step α_k m
 
 (Nocedal & Wright, *Numerical Optimization*, Algorithms 7.4, 3.5 and 3.6), which gives sᵀy > 0, so every
 H_k is positive definite and every d_k a descent direction. It stops at ``max_iter`` iterations, when
-max |∇f| ≤ ``gtol``, when an iteration lowers f by at most ``ftol`` max(|f|, 1) (relative, as L-BFGS-B's
-``factr``), or when no step along d_k lowers f any more (the line search fails: f is at its floating-point
+max |∇f| ≤ ``gtol``, when an iteration lowers f by at most ``ftol`` max(|f_k|, |f_{k+1}|, 1) (L-BFGS-B's
+relative test), or when no step along d_k lowers f any more (the line search fails: f is at its floating-point
 floor or not smooth there). A non-finite f counts as too large a step: the line search shrinks it.
 
 One file and no scipy: ``learn fit`` needs one unconstrained minimiser, and ``scipy.optimize`` took 0.37 s to
@@ -46,6 +46,8 @@ def minimize(fun: Objective, x0: np.ndarray, max_iter: int = 200, memory: int = 
     """The minimiser's end point from ``x0`` (see the module docstring); ``fun(x)`` returns (f, ∇f)."""
     x = np.array(x0, dtype=np.float64)
     f, g = fun(x)
+    if not (math.isfinite(f) and np.isfinite(g).all()):
+        raise ValueError("lbfgs.minimize: f or its gradient is not finite at the start")
     nfev = 1
     S: list[np.ndarray] = []
     Y: list[np.ndarray] = []
@@ -58,7 +60,7 @@ def minimize(fun: Objective, x0: np.ndarray, max_iter: int = 200, memory: int = 
         if not dg < 0:                                       # rounding left no descent: restart from −∇f
             S.clear(), Y.clear(), rho.clear()
             d, dg = -g, -float(g @ g)
-        # the first step has no curvature to scale it: one whose length is 1, at most a unit step
+        # the first step has no curvature to scale it: a step of length at most 1 (min(1, 1/|∇f|) along −∇f)
         alpha = min(1.0, 1.0 / math.sqrt(-dg)) if not S else 1.0
         step = _wolfe_step(fun, x, f, g, d, alpha)
         nfev += step[3]
@@ -71,9 +73,9 @@ def minimize(fun: Objective, x0: np.ndarray, max_iter: int = 200, memory: int = 
             S.append(s), Y.append(y), rho.append(1.0 / sy)
             if len(S) > memory:
                 S.pop(0), Y.pop(0), rho.pop(0)
-        decrease = f - f_new
+        small = f - f_new <= ftol * max(abs(f), abs(f_new), 1.0)
         x, f, g = x + s, f_new, g_new
-        if decrease <= ftol * max(abs(f), 1.0):
+        if small:
             return LbfgsResult(x, f, k + 1, nfev, "ftol")
     return LbfgsResult(x, f, max_iter, nfev, "max_iter")
 

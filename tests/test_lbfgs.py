@@ -105,6 +105,11 @@ def test_stops():
     assert res.fun < rosenbrock(np.zeros(10))[0]
 
 
+def test_a_start_where_f_is_not_finite_is_refused():
+    with pytest.raises(ValueError, match="not finite at the start"):
+        lbfgs.minimize(lambda x: (math.nan, np.zeros_like(x)), np.zeros(2))
+
+
 def test_a_function_with_no_descent_stops_with_the_line_search():
     """A gradient that lies (points uphill): no step lowers f; the start is returned, not a worse point."""
     def lying(x):
