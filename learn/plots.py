@@ -10,6 +10,7 @@ the target). No pyplot: a Figure with the Agg canvas, so nothing global is touch
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Sequence
 
@@ -25,6 +26,7 @@ from learn.rollout import reproduce_all, task_velocity
 
 GRID = 60
 ARROW = 0.014       # arrowhead length, a share of the view's side
+TITLE_WIDTH = 64    # characters of the title's lines (10 pt on the 6-inch figure)
 
 
 def _arrowheads(ax: Axes, lines: LineCollection, length: float) -> None:
@@ -142,7 +144,8 @@ class MotionFigure:
             (motion.metadata.get("demos_meta") or {}).get("plane")
         if plane:
             name += f" [{plane}]"
-        ax.set_title(f"{name} — {motion.kind}{slice_note}", color="white", fontsize=10)
+        # wrapped: a recording's task, plane and slice note run past the figure's width on one line
+        ax.set_title(textwrap.fill(f"{name} — {motion.kind}{slice_note}", TITLE_WIDTH), color="white", fontsize=10)
         # the legend in a row under the plot: loc="best" searched every streamline for a free spot (0.6 s
         # of a 4 s `learn fit`) and still covered the field
         leg = fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, facecolor="black",
