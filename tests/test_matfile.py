@@ -97,3 +97,14 @@ def test_lasa_loads_through_this_reader_as_before():
     for x, t, r in zip(d.x, d.t, ref[0]):
         np.testing.assert_array_equal(x, r[0, 0]["pos"].T)
         np.testing.assert_array_equal(t, r[0, 0]["t"].ravel())
+
+
+def test_a_damaged_lasa_file_is_one_demo_error(tmp_path, monkeypatch):
+    """A LASA install whose file is cut short: `learn fit lasa:Angle` says which shape and why."""
+    from learn import data
+    from learn.demos import DemoError
+
+    (tmp_path / "Angle.mat").write_bytes((_lasa_dir() / "Angle.mat").read_bytes()[:3000])
+    monkeypatch.setattr(data, "_lasa_dir", lambda: tmp_path)
+    with pytest.raises(DemoError, match=r"lasa:Angle: cannot read the LASA file \(truncated"):
+        data.load_lasa("Angle")
