@@ -42,13 +42,11 @@ def test_lyapunov_shape_objective_matches_scipy(monkeypatch):
     """The fit's own objective (learn.discrete._fit_shape, a squared hinge): scipy's L-BFGS-B and ours end at
     the same loss on a LASA shape."""
     from learn.data import load_lasa
-    from learn.discrete import DiscreteConfig, _fit_shape
+    from learn.discrete import DiscreteConfig, _fit_shape, _velocity_samples
 
     demos = load_lasa("Angle")
-    X = np.vstack([x[:-1] for x in demos.x]) / 40.0
-    Y = np.vstack([np.diff(x, axis=0) / np.diff(t)[:, None] for x, t in zip(demos.x, demos.t)]) / 40.0
-    keep = np.linalg.norm(X, axis=1) > 1e-3
-    X, Y = X[keep][::4], Y[keep][::4]
+    X, Y = _velocity_samples([x / 40.0 for x in demos.x], demos.t)       # what the fit gives _fit_shape
+    X, Y = X[::4], Y[::4]
     cfg = DiscreteConfig()
     rng = np.random.default_rng(0)
     Om = rng.normal(size=(cfg.g_features, 2)) * 2.0

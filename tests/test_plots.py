@@ -50,21 +50,13 @@ def test_a_field_with_no_streamlines_draws_no_heads():
     assert not [c for c in ax.collections if isinstance(c, PolyCollection)]
 
 
-def test_a_long_title_is_wrapped_inside_the_figure(tmp_path):
+def test_a_long_title_is_wrapped_inside_the_figure(tmp_path, reach_model):
     """A recording's name, plane and slice note make a title wider than the figure: it is wrapped, not cut."""
-    from learn.data import load_lasa
-    from learn.demos import Demos
-    from learn.fitting import fit
     from learn.plots import MotionFigure
-    from learn.train import preset
 
-    d = load_lasa("Line")
-    idx = np.r_[0:1000:25, 999]
-    demos = Demos(x=[x[idx] for x in d.x[:2]], t=[t[idx] for t in d.t[:2]], source=d.source, kind="discrete",
-                  meta=d.meta)
-    motion = fit(demos, settings=preset("fast"), progress=False, evaluate=False)
+    _, motion = reach_model
     title = "reach [3-D workspace (no plane)] recorded by a person at the keyboard, episode set 7 of 12"
-    figure = MotionFigure(motion, demos, title=title)
+    figure = MotionFigure(motion, None, title=title)
     figure.save(tmp_path / "long.png")
     text = figure._ax.title
     assert "\n" in text.get_text()
